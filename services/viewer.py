@@ -60,6 +60,8 @@ MAX_TRIANGLES = 300_000
 STATUS_INTERVAL_S = 1.0
 #: Without events (a cloud that started before us, a lost event), retry the mesh this often.
 MESH_RETRY_S = 5.0
+#: How often a view started before the router tries to reach it again.
+ROUTER_RETRY_S = 1.0
 _TRAIL_STEP_M = 0.005
 _DEFAULT_UP = (0.0, -1.0, 0.0)  # the world is the anchor edge's first camera: y points down
 
@@ -505,14 +507,39 @@ def serve_viewer(connect: str, http_port: int, site: str) -> None:
         except ProtoError as e:
             log.debug("telemetry sample undecodable: %s", e)
 
+    try:
+        server = make_server(state, http_port)
+    except OSError as e:
+        raise ViewerError(f"cannot serve the viewer on 127.0.0.1:{http_port}: {e}") from None
+    # The page is served at once, even before the router answers: a view started before the
+    # system (or across a router restart) says what it waits for and connects when it can.
+    http = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.5}, daemon=True)
+    http.start()
+    host, port = server.server_address[:2]
+    print(
+        f"edgerecon viewer: http://{host}:{port}/  (router {connect}, site {site}; Ctrl-C to stop)",
+        file=sys.stderr,
+        flush=True,
+    )
     conf = zenoh_config(ZenohSection(mode="client", connect=[connect]))
-    with zenoh.open(conf) as session:
+    session = None
+    try:
+        while session is None:
+            try:
+                session = zenoh.open(conf)
+            except zenoh.ZError as e:
+                state.set_error(f"waiting for the router at {connect}: {e}")
+                log.info("router at %s not reachable yet; retrying", connect)
+                time.sleep(ROUTER_RETRY_S)
+        state.set_error(None)
 
         def poll() -> None:
             last_try = 0.0
             while not stop.is_set():
                 woke = wake.wait(STATUS_INTERVAL_S)
                 wake.clear()
+                if stop.is_set():
+                    break
                 try:
                     statuses = query_statuses(session, keys, timeout_s=2.0)
                     state.set_statuses(statuses)
@@ -534,24 +561,19 @@ def serve_viewer(connect: str, http_port: int, site: str) -> None:
         poller = threading.Thread(target=poll, name="viewer-poll", daemon=True)
         poller.start()
         try:
-            server = make_server(state, http_port)
-        except OSError as e:
-            stop.set()
-            raise ViewerError(f"cannot serve the viewer on 127.0.0.1:{http_port}: {e}") from None
-        host, port = server.server_address[:2]
-        print(
-            f"edgerecon viewer: http://{host}:{port}/  (router {connect}, site {site}; Ctrl-C to stop)",
-            file=sys.stderr,
-            flush=True,
-        )
-        try:
-            server.serve_forever(poll_interval=0.5)
-        except KeyboardInterrupt:
-            pass
+            while http.is_alive():
+                http.join(0.5)
         finally:
             stop.set()
             wake.set()
-            server.server_close()
             poller.join(timeout=5.0)
-            for s in subs:
-                s.undeclare()
+            for sub in subs:
+                sub.undeclare()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stop.set()
+        server.shutdown()
+        server.server_close()
+        if session is not None:
+            session.close()

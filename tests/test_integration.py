@@ -105,6 +105,9 @@ def _viewer_during_run(port: int, stop: threading.Event, out: dict, tmp: Path) -
                     state = json.loads(r.read())
             except OSError:
                 state = {}
+            if proc.poll() is not None:
+                out["viewer_rc"] = proc.returncode
+                return
             mesh = state.get("mesh") or {}
             if (mesh.get("triangles") or 0) > 0:
                 out["mesh_seen_unix_s"] = time.time()
@@ -174,10 +177,12 @@ def test_two_edges_end_to_end(scene: Path, tmp_path: Path) -> None:
     assert np.isfinite(acc["chamfer_m"])
     # report.html was written; the live view showed the cloud's mesh while the run was going.
     assert (out / "report.html").stat().st_size > 10_000
-    # When the live view received a mesh while the run was going (not guaranteed on a fast,
-    # quiet machine: the first mesh can come with the final one), its canvas must show it.
-    if seen.get("mesh_seen_unix_s", float("inf")) < t_end and "screenshot" in seen:
-        img = mpimg.imread(seen["screenshot"])[..., :3]
-        centre = img[200:520, 250:650]
-        not_bg = np.abs(centre - np.array([27, 32, 39]) / 255.0).max(axis=2) > 0.06
-        assert not_bg.mean() > 0.2, f"live view canvas is {not_bg.mean():.0%} non-background"
+    # The live view (started before the router: it waits for it) showed a mesh during the run.
+    assert seen.get("viewer_rc") is None, f"the viewer exited early with status {seen.get('viewer_rc')}"
+    assert seen.get("mesh_seen_unix_s", float("inf")) < t_end, "the live view got no mesh during the run"
+    if chromium() is None:
+        pytest.skip("no chromium: the live-view screenshot was not taken (make test-deps installs it)")
+    img = mpimg.imread(seen["screenshot"])[..., :3]
+    centre = img[200:520, 250:650]
+    not_bg = np.abs(centre - np.array([27, 32, 39]) / 255.0).max(axis=2) > 0.06
+    assert not_bg.mean() > 0.2, f"live view canvas is {not_bg.mean():.0%} non-background"
