@@ -60,6 +60,7 @@ class EdgeReconRun:
     T_world_cam: np.ndarray
     mesh: o3d.geometry.TriangleMesh = field(repr=False)
     frames_integrated: int
+    pipeline_stats: dict[str, Any]
     frames_lost: int
     frames_recovered: int
     keyframes: int
@@ -85,6 +86,7 @@ def run_edgerecon_inprocess(
     measure what shipping frames instead of fragments would cost.
     """
     from cloud_node.fusion import CloudFusion
+    from edge_node.cache import FragmentResolver
     from edge_node.pipeline import EdgePipeline
     from proto import Fragment, decode, encode
 
@@ -114,8 +116,10 @@ def run_edgerecon_inprocess(
 
     t0 = time.perf_counter()
     cloud = CloudFusion(settings.cloud.params)
+    # The cloud side of the edge cache: references to earlier fragments' blocks resolved.
+    resolver = FragmentResolver(es.params.cache_window_fragments)
     for p in payloads:
-        cloud.add_fragment(decode(p, Fragment, limits=limits))
+        cloud.add_fragment(resolver.expand(decode(p, Fragment, limits=limits)))
     cloud_fuse_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     mesh = cloud.mesh()
@@ -133,6 +137,7 @@ def run_edgerecon_inprocess(
         T_world_cam=T,
         mesh=mesh,
         frames_integrated=st.frames_integrated,
+        pipeline_stats=st.as_dict(),
         frames_lost=st.frames_lost,
         frames_recovered=st.frames_recovered,
         keyframes=st.keyframes,
@@ -140,6 +145,24 @@ def run_edgerecon_inprocess(
         cloud_fuse_s=cloud_fuse_s,
         mesh_s=mesh_s,
     )
+
+
+def local_mesh(src: FrameSource, T_world_cam: np.ndarray, settings: Any) -> o3d.geometry.TriangleMesh:
+    """Every frame fused at full resolution, unquantised, at edgerecon's own poses, in-process.
+
+    What the issue compares the cloud mesh against: the same frames and poses fused locally,
+    so the F-score gap is what fragments cost (quantisation, keyframe selection, the
+    integration resolution, colour band), not tracking.
+    """
+    from edge_node.fusion import FragmentVolume
+
+    fp = settings.edge.params.fusion.model_copy(update={"block_count": 400_000})
+    vol = FragmentVolume(fp)
+    K = src.intrinsics.matrix()
+    for i in range(min(len(src), len(T_world_cam))):
+        f = src.frame(i)
+        vol.integrate(f.depth_m, f.color, K, T_world_cam[i])
+    return vol.mesh(settings.cloud.params.mesh_weight_threshold)
 
 
 def baseline_params_like(settings: Any) -> Open3DSlamParams:
@@ -293,6 +316,15 @@ def run_edge_bench(
         ref = common.load_reference(dataset, src)
         prog.update(ts, info="edgerecon")
         e_score = common.score(er.timestamps_s, er.T_world_cam, er.mesh, src, ref, n_samples=n_samples)
+        prog.update(ts, info="local fusion of the same frames")
+        local_score = common.score(
+            er.timestamps_s,
+            er.T_world_cam,
+            local_mesh(src, er.T_world_cam, settings),
+            src,
+            ref,
+            n_samples=n_samples,
+        )
         prog.update(ts, info="open3d")
         png_jpeg_bps = float(np.mean(er.png_jpeg_bytes)) * fps_src if er.png_jpeg_bytes else None
         o = open3d_side(
@@ -310,6 +342,20 @@ def run_edge_bench(
     e = {
         "frames": n,
         "frames_integrated": er.frames_integrated,
+        "frames_skipped": er.pipeline_stats["frames_skipped"],
+        "fscore_local_same_frames": local_score.get("fscore"),
+        "fscore_cloud_minus_local": (
+            None
+            if e_score.get("fscore") is None or local_score.get("fscore") is None
+            else e_score["fscore"] - local_score["fscore"]
+        ),
+        "fragments_motion_closed": er.pipeline_stats["fragments_motion_closed"],
+        "fragments_budget_closed": er.pipeline_stats["fragments_budget_closed"],
+        "edge_params": settings.edge.params.model_dump(),
+        "cache_accesses": er.pipeline_stats["cache_accesses"],
+        "cache_hits": er.pipeline_stats["cache_hits"],
+        "cache_hit_ratio": er.pipeline_stats["cache_hit_ratio"],
+        "cache_bytes_saved_raw": er.pipeline_stats["cache_bytes_saved_raw"],
         "lost_frames": er.frames_lost,
         "frames_recovered": er.frames_recovered,
         **_timing(er.frame_ms, er.cpu_ms, er.total_s, n),

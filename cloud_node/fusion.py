@@ -6,8 +6,10 @@ Each edge starts in its own frame with no prior. The first edge to deliver a fra
 configured anchor) defines the world frame. Every other edge keeps a map of its own (fused in its
 own frame) until global registration (FPFH + RANSAC + ICP) places that map against the world
 map; then ``T_world_edge`` is known, the edge's fragments are fused into the world model and its
-later fragments go straight there. Poses chain as ``T_world_cam = T_world_edge · T_edge_frag ·
-T_frag_cam``.
+later fragments go straight there. An edge also joins through a single verified loop closure
+between one of its fragments and a world fragment (place recognition across the joined/unjoined
+divide), which works where the two maps overlap too little for map-to-map registration. Poses
+chain as ``T_world_cam = T_world_edge · T_edge_frag · T_frag_cam``.
 """
 
 from __future__ import annotations
@@ -24,8 +26,14 @@ from cloud_node.global_model import GlobalTSDF
 from cloud_node.loop_closure import FragmentKeypoints, LoopParams, fragment_point_cloud, verify_candidate
 from cloud_node.place_recognition import PlaceIndex, PlaceParams
 from cloud_node.posegraph import PoseGraph, PoseGraphParams
-from cloud_node.registration import RegistrationParams, RegistrationResult, register_global
+from cloud_node.registration import (
+    RegistrationParams,
+    RegistrationResult,
+    prepare_features,
+    register_global,
+)
 from edge_node.blocks import BlockSet, QuantisedBlocks, dequantise
+from edge_node.fusion import invert_rigid
 from proto import Fragment
 
 log = logging.getLogger(__name__)
@@ -39,10 +47,22 @@ class CloudParams(BaseModel):
     mesh_weight_threshold: float = Field(1.0, ge=0)
     registration: RegistrationParams = Field(default_factory=RegistrationParams)
     loop_closure: bool = Field(True, description="search, verify and optimise loop closures")
+    # 5 rather than 2: on 7-Scenes redkitchen split over two edges, verifying five candidates per
+    # fragment found 113 loops instead of 24-30 and raised the F-score at 5 cm from 0.56-0.66 to
+    # 0.83-0.84 (same ATE), at about 0.1-0.2 s more cloud time per fragment.
     loop_candidates: int = Field(
-        2, ge=1, le=20, description="place-recognition candidates verified per fragment"
+        5, ge=1, le=20, description="place-recognition candidates verified per fragment"
     )
     loop_min_score: float = Field(0.05, ge=0, le=1, description="place-recognition similarity floor")
+    join_by_loop: bool = Field(
+        True, description="join an unjoined edge through a verified loop closure with the world"
+    )
+    join_retry_growth: float = Field(
+        0.25,
+        ge=0,
+        description="retry registering an unjoined edge once its map plus the world's grew by this "
+        "fraction (in fragments) since the last try; always once more when every edge is complete",
+    )
     refuse_translation_m: float = Field(0.01, gt=0, description="re-fuse a fragment that moved more")
     refuse_rotation_deg: float = Field(0.5, gt=0)
     loop: LoopParams = Field(default_factory=LoopParams)
@@ -74,6 +94,7 @@ class EdgeMap:
     local: GlobalTSDF | None = None  # the edge's own map until it joins the world
     attempts: int = 0
     last_attempt: tuple[int, int] = (-1, -1)  # (edge fragments, world fragments) at the last try
+    final_attempted: bool = False  # tried once with every edge complete
     last_reason: str = ""
     frames_total: int | None = None
     final_seq: int | None = None
@@ -164,6 +185,9 @@ class CloudFusion:
             if em.local is None:
                 em.local = self._new_grid()
             em.local.fuse(rec.blocks, rec.T_edge_frag)
+            if self.params.loop_closure and self.params.join_by_loop:
+                self._index(rec)
+                self._join_by_loop(rec)
         self.fuse_ms.append((time.perf_counter() - t0) * 1e3)
         return True
 
@@ -202,10 +226,13 @@ class CloudFusion:
         candidates = self.place.query(
             rec.keypoints.descriptors,
             k=self.params.loop_candidates,
-            exclude=lambda k: k[0] == rec.edge_id and abs(k[1] - rec.seq) <= 1,
+            exclude=lambda k: (
+                (k[0] == rec.edge_id and abs(k[1] - rec.seq) <= 1)
+                or self.edges[k[0]].fragments[k[1]].T_world_frag is None  # not in the world (yet)
+            ),
             min_score=self.params.loop_min_score,
         )
-        self.place.add(key, rec.keypoints.descriptors)
+        self._index(rec)
         for cand_key, score in candidates:
             cand = self.edges[cand_key[0]].fragments[cand_key[1]]
             res = verify_candidate(
@@ -227,6 +254,98 @@ class CloudFusion:
                 self._loop_ids[lid] = len(self.loops)
                 self._pending_loops += 1
             self.loops.append(entry)
+        if self.params.join_by_loop:
+            self._join_by_loop(rec)
+
+    def _index(self, rec: FragmentRecord) -> None:
+        """Add a fragment's keypoint descriptors to the place index (once)."""
+        key = (rec.edge_id, rec.seq)
+        if rec.keypoints is not None and len(rec.keypoints) and key not in self.place:
+            self.place.add(key, rec.keypoints.descriptors)
+
+    def _join_by_loop(self, rec: FragmentRecord) -> bool:
+        """Join an unjoined edge through a verified loop closure between it and the world.
+
+        Why: map-to-map registration needs the two maps to overlap over much of the edge's map;
+        two edges that saw mostly different parts of a scene (halves of a sequence, quarters of
+        a room) fail it, although single fragments of theirs see the same place. Place
+        recognition finds such pairs across the joined/unjoined divide; a verified pair (feature
+        RANSAC, then ICP between the fragment surfaces) gives ``T_world_edge`` directly, and the
+        pair becomes a certain constraint tying the edge's fragments into the world graph.
+        ``rec`` is either an unjoined edge's new fragment (its candidates are world fragments)
+        or a new world fragment (its candidates are unjoined edges' fragments).
+        """
+        if rec.keypoints is None or len(rec.keypoints) == 0 or self.world is None:
+            return False
+        mine = self.edges[rec.edge_id]
+        if mine.joined and all(e.joined for e in self.edges.values()):
+            return False
+        candidates = self.place.query(
+            rec.keypoints.descriptors,
+            k=self.params.loop_candidates,
+            exclude=lambda k: k[0] == rec.edge_id or self.edges[k[0]].joined == mine.joined,
+            min_score=self.params.loop_min_score,
+        )
+        for cand_key, score in candidates:
+            cand = self.edges[cand_key[0]].fragments[cand_key[1]]
+            world_rec, edge_rec = (rec, cand) if mine.joined else (cand, rec)
+            em = self.edges[edge_rec.edge_id]
+            if em.joined or world_rec.T_world_frag is None or edge_rec.keypoints is None:
+                continue
+            t0 = time.perf_counter()
+            res = verify_candidate(
+                world_rec.keypoints,
+                edge_rec.keypoints,
+                self._surface(world_rec),
+                self._surface(edge_rec),
+                self.params.loop,
+            )
+            em.attempts += 1
+            em.last_reason = f"loop {world_rec.edge_id}/{world_rec.seq}: {res.reason}"
+            self.loops.append(
+                {
+                    "a": [world_rec.edge_id, world_rec.seq],
+                    "b": [edge_rec.edge_id, edge_rec.seq],
+                    "score": float(score),
+                    "verified": bool(res.success),
+                    "reason": res.reason,
+                    "inter_edge": True,
+                    "join": True,
+                    "t_a_s": float(world_rec.timestamps_s[0]),
+                    "t_b_s": float(edge_rec.timestamps_s[0]),
+                    "accepted": True if res.success else None,
+                }
+            )
+            reg = RegistrationResult(
+                bool(res.success),
+                world_rec.T_world_frag @ res.T_a_b @ invert_rigid(edge_rec.T_edge_frag),
+                float(res.fitness),
+                float(res.inlier_rmse_m),
+                0.0,
+                res.information,
+                f"loop closure {world_rec.edge_id}/{world_rec.seq} ~ {edge_rec.edge_id}/{edge_rec.seq}: "
+                f"{res.reason}",
+            )
+            log.info("join %s by loop closure: %s (%s)", em.edge_id, res.success, reg.reason)
+            if not res.success:
+                continue
+            self.joins.append(JoinEvent(em.edge_id, True, reg, time.perf_counter() - t0))
+            em.T_world_edge = reg.T_target_source
+            em.joined_unix_s = time.time()
+            em.local = None
+            for r in sorted(em.fragments.values(), key=lambda r: r.seq):
+                self._fuse_world(em, r)
+            if self.params.loop_closure:
+                self.graph.add_loop(
+                    (world_rec.edge_id, world_rec.seq),
+                    (edge_rec.edge_id, edge_rec.seq),
+                    res.T_a_b,
+                    res.information,
+                    True,
+                )
+                self._pending_loops += 1
+            return True
+        return False
 
     def _surface(self, rec: FragmentRecord) -> o3d.geometry.PointCloud:
         key = (rec.edge_id, rec.seq)
@@ -288,19 +407,23 @@ class CloudFusion:
         if n_world == 0:
             return events
         target: o3d.geometry.PointCloud | None = None
+        target_features = None
+        complete = self.all_complete()
         for em in self.edges.values():
             if em.joined or em.local is None:
                 continue
             state = (len(em.fragments), n_world)
-            if state == em.last_attempt:
+            if not self._should_try(em, state, complete):
                 continue
             em.last_attempt = state
+            em.final_attempted = complete
             em.attempts += 1
             t0 = time.perf_counter()
             if target is None:
                 target = self.world.extract_point_cloud(self.params.mesh_weight_threshold)
+                target_features = prepare_features(target, self.params.registration)
             source = em.local.extract_point_cloud(self.params.mesh_weight_threshold)
-            res = register_global(source, target, self.params.registration)
+            res = register_global(source, target, self.params.registration, target_features)
             ev = JoinEvent(em.edge_id, res.success, res, time.perf_counter() - t0)
             events.append(ev)
             self.joins.append(ev)
@@ -316,6 +439,24 @@ class CloudFusion:
                 target = None  # the world grew
                 n_world = self.world_fragment_count()
         return events
+
+    def _should_try(self, em: EdgeMap, state: tuple[int, int], complete: bool) -> bool:
+        """Whether registering ``em`` again can tell more than its last try did.
+
+        Why a geometric back-off: a global registration costs seconds on a shared CPU, and
+        retrying an edge on every new fragment anywhere (as four edges streaming at once cause)
+        starved fusion and meshing. Retrying when the two maps together grew by
+        ``join_retry_growth`` bounds the tries to O(log n) per edge; the last try happens once
+        every edge is complete, so a join that the full maps allow is never missed.
+        """
+        if state == em.last_attempt:
+            return False
+        if em.last_attempt == (-1, -1):
+            return True
+        if complete and not em.final_attempted:
+            return True
+        before = em.last_attempt[0] + em.last_attempt[1]
+        return state[0] + state[1] >= before * (1.0 + self.params.join_retry_growth)
 
     def _tie_join(self, em: EdgeMap, res: RegistrationResult) -> None:
         """The verified map-to-map registration as a certain constraint in the pose graph."""

@@ -31,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from cloud_node.incremental_mesh import IncrementalMesher
 from edge_node.blocks import BlockSet, decode_keys, empty_block_set, encode_keys
 from edge_node.fusion import (
     CPU,
@@ -47,6 +48,10 @@ from edge_node.fusion import (
 _MIN_WEIGHT = 1e-3
 # World voxels resampled per chunk: bounds the temporaries (8 neighbours × several arrays).
 _CHUNK_VOXELS = 1 << 18
+# Largest cell bounding box (voxels) marked in a dense bitmap, and largest fragment block
+# bounding box looked up through a dense table; beyond them fusion sorts instead.
+_BITMAP_MAX_VOXELS = 1 << 27
+_TABLE_MAX_BLOCKS = 1 << 22
 _CORNERS = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=np.int64)
 
 
@@ -59,6 +64,102 @@ def _find_blocks(
     pos = np.minimum(pos, sorted_codes.shape[0] - 1)
     found = sorted_codes[pos] == codes
     return order[pos].astype(np.int64), found
+
+
+def _empty_resample() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    empty = np.zeros((0,), np.float64)
+    return np.zeros((0, 3), np.int64), empty, empty, np.zeros((0, 3), np.float64)
+
+
+class _FragmentLookup:
+    """A fragment's voxels packed for trilinear interpolation at arbitrary points.
+
+    Each voxel row holds ``[observed, tsdf·observed, weight, colour·observed]`` (float32), with a
+    zero row appended for voxels the fragment does not have. Every quantity the interpolation
+    needs is then a trilinear sum of rows: one gather per corner instead of five, and a missing
+    neighbour needs no special case. Blocks are found through a dense table over the blocks'
+    bounding box (binary search over sorted codes when the box is too large).
+    """
+
+    def __init__(self, blocks: BlockSet) -> None:
+        R = blocks.block_resolution
+        self.R = R
+        n = len(blocks)
+        obs = (blocks.weight > 0).reshape(-1).astype(np.float32)
+        packed = np.empty((n * R**3 + 1, 6), dtype=np.float32)
+        packed[:-1, 0] = obs
+        packed[:-1, 1] = blocks.tsdf.reshape(-1) * obs
+        packed[:-1, 2] = blocks.weight.reshape(-1)
+        packed[:-1, 3:] = blocks.color.reshape(-1, 3) * obs[:, None]
+        packed[-1] = 0.0
+        self.packed = packed
+        self.missing = n * R**3
+        keys = blocks.keys.astype(np.int64)
+        self.lo = keys.min(axis=0)
+        self.shape = keys.max(axis=0) - self.lo + 1
+        if int(np.prod(self.shape)) <= _TABLE_MAX_BLOCKS:
+            self.table: np.ndarray | None = np.full(int(np.prod(self.shape)), -1, dtype=np.int64)
+            rel = keys - self.lo
+            self.table[(rel[:, 0] * self.shape[1] + rel[:, 1]) * self.shape[2] + rel[:, 2]] = np.arange(n)
+        else:
+            self.table = None
+            codes = encode_keys(keys)
+            self.order = np.argsort(codes, kind="stable")
+            self.sorted_codes = codes[self.order]
+
+    def _block_index(self, bx: np.ndarray, by: np.ndarray, bz: np.ndarray) -> np.ndarray:
+        """Index of block (bx, by, bz) in the fragment, or -1."""
+        if self.table is not None:
+            rx, ry, rz = bx - self.lo[0], by - self.lo[1], bz - self.lo[2]
+            inside = (
+                (rx >= 0)
+                & (rx < self.shape[0])
+                & (ry >= 0)
+                & (ry < self.shape[1])
+                & (rz >= 0)
+                & (rz < self.shape[2])
+            )
+            lin = np.where(inside, (rx * self.shape[1] + ry) * self.shape[2] + rz, 0)
+            return np.where(inside, self.table[lin], -1)
+        idx, found = _find_blocks(np.stack([bx, by, bz], axis=1), self.sorted_codes, self.order)
+        return np.where(found, idx, -1)
+
+    def interpolate(
+        self, q: np.ndarray, min_observed_fraction: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Trilinear tsdf, weight, colour and keep-mask at (M,3) points ``q`` in fragment voxels."""
+        R = self.R
+        base = np.floor(q)
+        frac = (q - base).astype(np.float32)
+        base = base.astype(np.int64)
+        # Per axis and offset (0 or 1): block coordinate and local voxel coordinate.
+        blk = [[None, None], [None, None], [None, None]]
+        loc = [[None, None], [None, None], [None, None]]
+        for axis in range(3):
+            for off in (0, 1):
+                c = base[:, axis] + off
+                b = c // R
+                blk[axis][off] = b
+                loc[axis][off] = c - b * R
+        acc = np.zeros((q.shape[0], 6), dtype=np.float32)
+        rows = np.empty_like(acc)
+        axis_w = [(1.0 - frac[:, a], frac[:, a]) for a in range(3)]
+        for ox, oy, oz in _CORNERS:
+            bi = self._block_index(blk[0][ox], blk[1][oy], blk[2][oz])
+            flat = bi * R**3 + loc[2][oz] * (R * R) + loc[1][oy] * R + loc[0][ox]
+            flat = np.where(bi >= 0, flat, self.missing)
+            a = axis_w[0][ox] * axis_w[1][oy] * axis_w[2][oz]
+            # np.take into a reused buffer: about 4x faster than fancy-indexing rows.
+            np.take(self.packed, flat, axis=0, out=rows)
+            rows *= a[:, None]
+            acc += rows
+        mass = acc[:, 0].astype(np.float64)
+        w = acc[:, 2].astype(np.float64)
+        keep = (mass >= min_observed_fraction - 1e-6) & (w >= _MIN_WEIGHT)
+        safe = np.where(mass > 0, mass, 1.0)
+        t = np.clip(acc[:, 1] / safe, -1.0, 1.0)
+        c = acc[:, 3:] / safe[:, None]
+        return t, w, c, keep
 
 
 class GlobalModelError(ValueError):
@@ -96,6 +197,7 @@ class GlobalTSDF:
         self.weight_max = float(weight_max)
         self.min_observed_fraction = float(min_observed_fraction)
         self._vbg = make_voxel_block_grid(self.voxel_size_m, self.block_resolution, self.max_block_count)
+        self._mesher = IncrementalMesher(self.voxel_size_m, self.block_resolution)
 
     # ------------------------------------------------------------------ public API
     def fuse(self, blocks: BlockSet, T_world_frag: np.ndarray, sign: float = +1.0) -> int:
@@ -114,9 +216,22 @@ class GlobalTSDF:
             return 0
         return self._accumulate(world_vox, t, w, c, float(sign))
 
-    def extract_mesh(self, weight_threshold: float = 1.0) -> o3d.geometry.TriangleMesh:
-        """Marching-cubes mesh of voxels with weight ≥ ``weight_threshold`` (vertex colours 0..1)."""
-        return grid_mesh(self._vbg, weight_threshold)
+    def extract_mesh(
+        self, weight_threshold: float = 1.0, incremental: bool = True
+    ) -> o3d.geometry.TriangleMesh:
+        """Marching-cubes mesh of voxels with weight ≥ ``weight_threshold`` (vertex colours 0..1).
+
+        Incremental by default: only the regions changed since the previous call are
+        re-extracted (see :mod:`cloud_node.incremental_mesh`); the triangles are the same as a
+        full extraction's, with vertices on region boundaries duplicated.
+        """
+        if not incremental:
+            return grid_mesh(self._vbg, weight_threshold)
+        return self._mesher.mesh(self._vbg, weight_threshold)
+
+    def mesh_stats(self) -> dict:
+        """What the last incremental extraction did (regions cached / re-extracted, full or not)."""
+        return dict(self._mesher.last_stats)
 
     def extract_point_cloud(self, weight_threshold: float = 1.0) -> o3d.geometry.PointCloud:
         """Zero-crossing points (normals, colours 0..1) of voxels with weight ≥ ``weight_threshold``."""
@@ -137,6 +252,7 @@ class GlobalTSDF:
     def clear(self) -> None:
         """Forget everything (a fresh grid: Open3D reuses erased buffers without zeroing them)."""
         self._vbg = make_voxel_block_grid(self.voxel_size_m, self.block_resolution, self.max_block_count)
+        self._mesher.invalidate()
 
     # ------------------------------------------------------------------ internals
     def _check_grid(self, blocks: BlockSet) -> None:
@@ -155,50 +271,42 @@ class GlobalTSDF:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """World voxels near the moved fragment surface and the fragment's values there.
 
-        Returns (M,3) int64 world voxel indices and, per voxel, tsdf, weight (float64) and
-        colour (M,3 float64).
+        Returns (M,3) int64 world voxel indices, grouped by world block in block-code order
+        (so :meth:`_accumulate` can find the blocks without sorting), and, per voxel, tsdf,
+        weight (float64) and colour (M,3 float64).
         """
-        R = self.block_resolution
         vs = self.voxel_size_m
         # 1. Near-surface fragment voxels in world voxel units; the 8 corners of their cells.
         surf = (blocks.weight > 0) & (np.abs(blocks.tsdf) < 1.0)
         b, z, y, x = np.nonzero(surf)
         if b.size == 0:
-            empty = np.zeros((0,), np.float64)
-            return np.zeros((0, 3), np.int64), empty, empty, np.zeros((0, 3), np.float64)
+            return _empty_resample()
+        R = self.block_resolution
         v = blocks.keys[b].astype(np.int64) * R + np.stack([x, y, z], axis=1)
-        rot = T_world_frag[:3, :3]
-        p_world = v.astype(np.float64) @ rot.T + T_world_frag[:3, 3] / vs
+        del b, x, y, z
+        p_world = v.astype(np.float64) @ T_world_frag[:3, :3].T + T_world_frag[:3, 3] / vs
         cell = np.floor(p_world).astype(np.int64)
-        codes = np.unique(encode_keys((cell[:, None, :] + _CORNERS[None]).reshape(-1, 3)))
+        del p_world, v
+        world_vox = self._cell_corners(cell)
+        del cell
 
-        # 2. Sorted fragment block codes for the binary-search lookup.
-        frag_codes = encode_keys(blocks.keys)
-        order = np.argsort(frag_codes, kind="stable")
-        sorted_codes = frag_codes[order]
+        # 2. Interpolate the fragment at each world voxel mapped back into it, chunk by chunk.
+        lookup = _FragmentLookup(blocks)
         T_frag_world = invert_rigid(T_world_frag)
-        tsdf_flat = blocks.tsdf.reshape(-1)
-        weight_flat = blocks.weight.reshape(-1)
-        color_flat = blocks.color.reshape(-1, 3)
-
+        rot = T_frag_world[:3, :3].T
+        shift = T_frag_world[:3, 3] / vs
         out_vox, out_t, out_w, out_c = [], [], [], []
-        for start in range(0, codes.shape[0], _CHUNK_VOXELS):
-            g = decode_keys(codes[start : start + _CHUNK_VOXELS])
-            q = g.astype(np.float64) @ T_frag_world[:3, :3].T + T_frag_world[:3, 3] / vs
-            base = np.floor(q)
-            frac = q - base
-            base = base.astype(np.int64)
-            t, w, c, keep = self._interpolate(
-                base, frac, sorted_codes, order, tsdf_flat, weight_flat, color_flat
-            )
+        for start in range(0, world_vox.shape[0], _CHUNK_VOXELS):
+            g = world_vox[start : start + _CHUNK_VOXELS]
+            q = g.astype(np.float64) @ rot + shift
+            t, w, c, keep = lookup.interpolate(q, self.min_observed_fraction)
             if keep.any():
                 out_vox.append(g[keep])
                 out_t.append(t[keep])
                 out_w.append(w[keep])
                 out_c.append(c[keep])
         if not out_vox:
-            empty = np.zeros((0,), np.float64)
-            return np.zeros((0, 3), np.int64), empty, empty, np.zeros((0, 3), np.float64)
+            return _empty_resample()
         return (
             np.concatenate(out_vox),
             np.concatenate(out_t),
@@ -206,57 +314,54 @@ class GlobalTSDF:
             np.concatenate(out_c),
         )
 
-    def _interpolate(
-        self,
-        base: np.ndarray,
-        frac: np.ndarray,
-        sorted_codes: np.ndarray,
-        order: np.ndarray,
-        tsdf_flat: np.ndarray,
-        weight_flat: np.ndarray,
-        color_flat: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Trilinear interpolation of the fragment at ``base + frac`` (fragment voxel units)."""
+    def _cell_corners(self, cell: np.ndarray) -> np.ndarray:
+        """Distinct corners of the (N,3) world cells, as (M,3) int64 voxels grouped by block.
+
+        Why a bitmap: ``np.unique`` over the 8·N corner codes (millions) was the largest single
+        cost of fusing; marking a dense bitmap over the cells' bounding box (laid out block by
+        block, so its non-zero positions come out in block-code order) is several times cheaper.
+        Falls back to sorting when the bounding box is too large for a bitmap.
+        """
         R = self.block_resolution
         R3 = R**3
-        n = base.shape[0]
-        base_block = base // R
-        base_local = base - base_block * R
-        base_idx, base_found = _find_blocks(base_block, sorted_codes, order)
-
-        mass = np.zeros(n)
-        t_acc = np.zeros(n)
-        w_acc = np.zeros(n)
-        c_acc = np.zeros((n, 3))
-        axis_w = (1.0 - frac, frac)  # trilinear factor per axis for offset 0 and 1
-        at_edge = base_local == R - 1
-        base_flat = base_idx * R3 + base_local[:, 2] * (R * R) + base_local[:, 1] * R + base_local[:, 0]
-        for off in _CORNERS:
-            ox, oy, oz = (int(o) for o in off)
-            flat = base_flat + (oz * R * R + oy * R + ox)
-            found = base_found
-            # Most neighbours share the base voxel's block; only look up the ones that cross.
-            crossing = np.any(at_edge & off.astype(bool), axis=1)
-            if crossing.any():
-                found = base_found.copy()
-                nb = base[crossing] + off
-                nb_block = nb // R
-                nb_local = nb - nb_block * R
-                nb_idx, found[crossing] = _find_blocks(nb_block, sorted_codes, order)
-                flat[crossing] = nb_idx * R3 + nb_local[:, 2] * (R * R) + nb_local[:, 1] * R + nb_local[:, 0]
-            flat = np.where(found, flat, 0)
-            wv = np.where(found, weight_flat[flat], np.float32(0)).astype(np.float64)
-            a = axis_w[ox][:, 0] * axis_w[oy][:, 1] * axis_w[oz][:, 2]
-            a = np.where(wv > 0, a, 0.0)
-            mass += a
-            t_acc += a * tsdf_flat[flat]
-            w_acc += a * wv
-            c_acc += a[:, None] * color_flat[flat]
-        keep = (mass >= self.min_observed_fraction - 1e-9) & (w_acc >= _MIN_WEIGHT)
-        safe = np.where(mass > 0, mass, 1.0)
-        t = np.clip(t_acc / safe, -1.0, 1.0)
-        c = c_acc / safe[:, None]
-        return t, w_acc, c, keep
+        lo = cell.min(axis=0)
+        hi = cell.max(axis=0) + 1
+        blo = lo // R
+        nb = hi // R - blo + 1
+        size = int(np.prod(nb)) * R3
+        if size > _BITMAP_MAX_VOXELS:
+            corners = (cell[:, None, :] + _CORNERS[None]).reshape(-1, 3)
+            codes = np.unique(encode_keys(corners))
+            vox = decode_keys(codes)
+            order = np.argsort(encode_keys(vox // R), kind="stable")
+            return vox[order]
+        # Per axis, the linear offset of coordinate c and of c + 1 (block part and voxel part).
+        strides_block = np.array([nb[1] * nb[2] * R3, nb[2] * R3, R3], dtype=np.int64)
+        strides_local = np.array([1, R, R * R], dtype=np.int64)  # x + y·R + z·R²
+        parts = []
+        for axis in range(3):
+            c = cell[:, axis]
+            per = []
+            for off in (0, 1):
+                cc = c + off
+                bb = cc // R
+                per.append((bb - blo[axis]) * strides_block[axis] + (cc - bb * R) * strides_local[axis])
+            parts.append(per)
+        bitmap = np.zeros(size, dtype=bool)
+        for ox, oy, oz in _CORNERS:
+            bitmap[parts[0][ox] + parts[1][oy] + parts[2][oz]] = True
+        lin = np.flatnonzero(bitmap)
+        del bitmap
+        blk, rem = np.divmod(lin, R3)
+        bx, r2 = np.divmod(blk, nb[1] * nb[2])
+        by, bz = np.divmod(r2, nb[2])
+        lz, r3 = np.divmod(rem, R * R)
+        ly, lx = np.divmod(r3, R)
+        out = np.empty((lin.shape[0], 3), dtype=np.int64)
+        out[:, 0] = (bx + blo[0]) * R + lx
+        out[:, 1] = (by + blo[1]) * R + ly
+        out[:, 2] = (bz + blo[2]) * R + lz
+        return out
 
     def _accumulate(self, vox: np.ndarray, t: np.ndarray, w: np.ndarray, c: np.ndarray, sign: float) -> int:
         """Running weighted average of (t, w, c) into world voxels ``vox`` (sign -1: remove)."""
@@ -264,7 +369,13 @@ class GlobalTSDF:
         R3 = R**3
         block = vox // R
         local = vox - block * R
-        ucodes, inverse = np.unique(encode_keys(block), return_inverse=True)
+        bcodes = encode_keys(block)
+        if bcodes.shape[0] and np.all(bcodes[1:] >= bcodes[:-1]):  # grouped (from _resample)
+            starts = np.flatnonzero(np.r_[True, bcodes[1:] != bcodes[:-1]])
+            ucodes = bcodes[starts]
+            inverse = np.repeat(np.arange(starts.shape[0]), np.diff(np.r_[starts, bcodes.shape[0]]))
+        else:
+            ucodes, inverse = np.unique(bcodes, return_inverse=True)
         ukeys = decode_keys(ucodes).astype(np.int32)
         hm = self._vbg.hashmap()
         keys_t = o3d.core.Tensor(ukeys, device=CPU)
@@ -315,6 +426,7 @@ class GlobalTSDF:
         C_view[flat] = np.clip(C_new, 0.0, 255.0)
 
         touched = int(found.sum())
+        self._mesher.mark_dirty(ukeys[found])
         if sign < 0:
             self._erase_empty(buf[found], ukeys[found])
         return touched

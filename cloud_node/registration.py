@@ -50,16 +50,31 @@ def _prepare(pcd: o3d.geometry.PointCloud, p: RegistrationParams):
     return down, fpfh
 
 
+def prepare_features(
+    pcd: o3d.geometry.PointCloud, params: RegistrationParams | None = None
+) -> tuple[o3d.geometry.PointCloud, o3d.pipelines.registration.Feature]:
+    """Downsampled cloud (with normals) and its FPFH features, as :func:`register_global` uses.
+
+    Why public: the cloud registers several unjoined edges against the same world map in one
+    pass; computing the world's features once for all of them halves the cost with two edges.
+    """
+    return _prepare(pcd, params or RegistrationParams())
+
+
 def register_global(
     source: o3d.geometry.PointCloud,
     target: o3d.geometry.PointCloud,
     params: RegistrationParams | None = None,
+    target_features: tuple[o3d.geometry.PointCloud, o3d.pipelines.registration.Feature] | None = None,
 ) -> RegistrationResult:
-    """Find ``T_target_source`` aligning ``source`` onto ``target`` without an initial guess."""
+    """Find ``T_target_source`` aligning ``source`` onto ``target`` without an initial guess.
+
+    ``target_features``: ``prepare_features(target, params)`` when the caller already has it.
+    """
     p = params or RegistrationParams()
     fail = RegistrationResult(False, np.eye(4), 0.0, float("inf"), 0.0, np.zeros((6, 6)), "")
     src, src_f = _prepare(source, p)
-    dst, dst_f = _prepare(target, p)
+    dst, dst_f = target_features if target_features is not None else _prepare(target, p)
     if len(src.points) < p.min_points or len(dst.points) < p.min_points:
         fail.reason = f"too few points ({len(src.points)} source, {len(dst.points)} target)"
         return fail

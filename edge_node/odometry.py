@@ -43,6 +43,14 @@ class TrackingParams(BaseModel):
     # Re-seed from ORB matches when the fitness falls below this fraction of the recent one.
     reseed_fitness_ratio: float = Field(0.85, gt=0, le=1)
     orb_features: int = Field(1000, ge=50)
+    # Coarse to fine by resolution too: frames wider than this are halved (repeatedly) before
+    # tracking, so a 640x480 camera is tracked at 320x240 (4x fewer pixels, ~4x less time here;
+    # ATE on 7-Scenes 2.4 vs 2.2 cm over 300 frames). 0 tracks at the input resolution.
+    track_width_px: int = Field(320, ge=0)
+    # What a frame is aligned to: the previous frame, or the last keyframe (falling back to the
+    # previous frame). Measured on 7-Scenes at 320x240, 300 frames: previous 2.4 cm ATE,
+    # keyframe 4.2 cm (the keyframe is up to 10 cm / 10 degrees away), so previous by default.
+    reference: Literal["keyframe", "previous"] = "previous"
 
 
 @dataclass
@@ -66,6 +74,42 @@ def to_rgbd_image(color: np.ndarray, depth_m: np.ndarray) -> o3d.t.geometry.RGBD
     c = _o3c.Tensor(np.ascontiguousarray(color, dtype=np.float32) / 255.0, device=_CPU)
     d = _o3c.Tensor(np.ascontiguousarray(depth_m, dtype=np.float32), device=_CPU)
     return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(c), o3d.t.geometry.Image(d))
+
+
+def downscale_factor(width_px: int, target_width_px: int) -> int:
+    """The largest power of two ``s`` (at most 8) with ``width_px / s >= target_width_px``; 1 if none."""
+    s = 1
+    if target_width_px <= 0:
+        return 1
+    while s < 8 and width_px // (2 * s) >= target_width_px:
+        s *= 2
+    return s
+
+
+def scale_intrinsics(K: np.ndarray, s: int) -> np.ndarray:
+    """Intrinsics of an image shrunk by ``s`` (pixel centres kept: ``c' = (c + 0.5) / s - 0.5``)."""
+    Ks = np.asarray(K, np.float64).copy()
+    if s == 1:
+        return Ks
+    Ks[0, 0] /= s
+    Ks[1, 1] /= s
+    Ks[0, 2] = (Ks[0, 2] + 0.5) / s - 0.5
+    Ks[1, 2] = (Ks[1, 2] + 0.5) / s - 0.5
+    return Ks
+
+
+def downscale_rgbd(color: np.ndarray, depth_m: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray]:
+    """Colour area-averaged, depth subsampled at block centres by ``s``.
+
+    Why not average depth: across an object boundary the mean is a point on neither surface
+    (a flying pixel); a sample is always a real measurement.
+    """
+    if s == 1:
+        return color, depth_m
+    h, w = depth_m.shape[0] // s, depth_m.shape[1] // s
+    c = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
+    d = np.ascontiguousarray(depth_m[s // 2 :: s, s // 2 :: s][:h, :w])
+    return c, d
 
 
 def _root(T: np.ndarray, n: int) -> np.ndarray:
@@ -149,7 +193,10 @@ class FrameToFrameTracker:
     params: TrackingParams = field(default_factory=TrackingParams)
 
     def __post_init__(self) -> None:
-        self._K = _o3c.Tensor(np.asarray(self.K, dtype=np.float64), device=_CPU)
+        self._K_full = np.asarray(self.K, dtype=np.float64)
+        self._scale: int | None = None  # fixed by the first frame's width
+        self._K_track = self._K_full
+        self._K = _o3c.Tensor(self._K_full, device=_CPU)
         self._criteria = [
             o3d.t.pipelines.odometry.OdometryConvergenceCriteria(int(n))
             for n in self.params.iterations_per_level
@@ -170,8 +217,21 @@ class FrameToFrameTracker:
             nfeatures=self.params.orb_features, nlevels=4, edgeThreshold=15, patchSize=15, fastThreshold=7
         )
 
+    @property
+    def scale(self) -> int:
+        """The factor frames are shrunk by before tracking (1 until the first frame)."""
+        return self._scale or 1
+
+    def _prepare(self, color: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._scale is None:
+            self._scale = downscale_factor(int(depth_m.shape[1]), self.params.track_width_px)
+            self._K_track = scale_intrinsics(self._K_full, self._scale)
+            self._K = _o3c.Tensor(self._K_track, device=_CPU)
+        return downscale_rgbd(color, depth_m, self._scale)
+
     def reset(self, color: np.ndarray, depth_m: np.ndarray, T_world_cam: np.ndarray) -> None:
         """Continue a track from this frame at this pose (after another node tracked meanwhile)."""
+        color, depth_m = self._prepare(color, depth_m)
         ref = _Keyframe(to_rgbd_image(color, depth_m), np.asarray(T_world_cam, np.float64), color, depth_m)
         self._prev = self._keyframe = ref
         self._velocity = np.eye(4)
@@ -183,17 +243,22 @@ class FrameToFrameTracker:
     def _odometry(
         self, src: o3d.t.geometry.RGBDImage, dst: o3d.t.geometry.RGBDImage, T_dst_src0: np.ndarray
     ) -> tuple[np.ndarray, float, float]:
-        res = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
-            src,
-            dst,
-            self._K,
-            _o3c.Tensor(T_dst_src0, _o3c.float64),
-            1.0,
-            self.params.depth_max_m,
-            self._criteria,
-            self._method,
-            o3d.t.pipelines.odometry.OdometryLossParams(depth_outlier_trunc=self.params.depth_diff_m),
-        )
+        try:
+            res = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+                src,
+                dst,
+                self._K,
+                _o3c.Tensor(T_dst_src0, _o3c.float64),
+                1.0,
+                self.params.depth_max_m,
+                self._criteria,
+                self._method,
+                o3d.t.pipelines.odometry.OdometryLossParams(depth_outlier_trunc=self.params.depth_diff_m),
+            )
+        except RuntimeError:
+            # Open3D raises on a singular system (no depth, no texture: a covered lens): that is
+            # a frame that cannot be tracked, not an error of the edge.
+            return np.asarray(T_dst_src0, np.float64), 0.0, float("inf")
         return res.transformation.numpy().astype(np.float64), float(res.fitness), float(res.inlier_rmse)
 
     def _plausible(self, T_step: np.ndarray, fitness: float) -> bool:
@@ -214,19 +279,21 @@ class FrameToFrameTracker:
             self._fitness_ref is not None and fitness < self.params.reseed_fitness_ratio * self._fitness_ref
         )
         if force_seed or poor:
-            seed = orb_seed(ref, cur, self._orb, self.K)
+            seed = orb_seed(ref, cur, self._orb, self._K_track)
             if seed is not None:
                 T2, f2, r2 = self._odometry(cur.rgbd, ref.rgbd, seed)
                 # Without a motion prior, the guess can converge to a wrong minimum with a high
                 # inlier fraction on self-similar scenes: trust the feature seed unless it is
-                # clearly worse.
-                margin = 0.9 if force_seed else 1.0
+                # clearly worse (seen: identity guess 0.28 m off at fitness 0.95, the seed right
+                # at 0.84, after a resume on a fast synthetic camera).
+                margin = 0.8 if force_seed else 1.0
                 if f2 > margin * fitness:
                     T_step, fitness, rmse, seeded = T2, f2, r2, True
         return T_step, fitness, rmse, seeded
 
     def track(self, color: np.ndarray, depth_m: np.ndarray) -> TrackResult:
-        """Estimate ``T_world_cam`` for the next frame."""
+        """Estimate ``T_world_cam`` for the next frame (full-resolution images in, see ``scale``)."""
+        color, depth_m = self._prepare(color, depth_m)
         rgbd = to_rgbd_image(color, depth_m)
         self.frames += 1
         if self._prev is None:
@@ -241,11 +308,21 @@ class FrameToFrameTracker:
         # No velocity yet on the second frame: seed it from features.
         force = self.frames == 2 or self._force_seed
         self._force_seed = False
-        T_step, fitness, rmse, seeded = self._best(cur, self._prev, T_guess, force_seed=force)
+        # Frame-to-keyframe: while the keyframe still overlaps, errors add up per keyframe, not
+        # per frame (a slow camera drifts far less); the previous frame is the fallback.
+        ref = self._prev
+        if self.params.reference == "keyframe" and self._keyframe is not None and not force:
+            ref = self._keyframe
+            T_guess = np.linalg.inv(ref.T_world_cam) @ T_pred
+        T_step, fitness, rmse, seeded = self._best(cur, ref, T_guess, force_seed=force)
+        if ref is not self._prev and not self._plausible(T_step, fitness):
+            ref = self._prev
+            T_guess = np.linalg.matrix_power(self._velocity, self._lost_streak + 1)
+            T_step, fitness, rmse, seeded = self._best(cur, ref, T_guess, force_seed=False)
         self.seeded += int(seeded)
         recovered = False
         if self._plausible(T_step, fitness):
-            T = self._prev.T_world_cam @ T_step
+            T = ref.T_world_cam @ T_step
         else:
             # Relocalise against the last keyframe, from the predicted pose or from features.
             kf = self._keyframe

@@ -6,20 +6,35 @@ runs the same class for frames offloaded to it.
 Frames: the first frame of the edge defines the edge's own frame (``T_edge_cam = I``); each
 fragment is anchored at its first frame (``T_edge_frag``), its voxels and keypoints are in that
 fragment frame, and every frame's pose inside it is ``T_frag_cam``.
+
+Cost at 640x480 (why the defaults): tracking runs at ``tracking.track_width_px`` (320: a quarter
+of the pixels); a frame is integrated only when it adds information (:func:`select_for_integration`:
+it moved, or it sees space the last integrated frame did not, or too many frames were skipped),
+at ``integrate_width_px`` (320 px still puts ~2.6 depth samples per 2 cm voxel at 2 m); a
+closed fragment's blocks go through the edge cache (:mod:`edge_node.cache`).
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 from pydantic import BaseModel, Field
 
 from edge_node.blocks import quantise
+from edge_node.cache import BlockCache
 from edge_node.features import OrbExtractor
-from edge_node.fusion import FragmentVolume, FusionParams
-from edge_node.odometry import FrameToFrameTracker, TrackingParams
+from edge_node.fusion import BlockBudgetExceededError, FragmentVolume, FusionParams
+from edge_node.odometry import (
+    FrameToFrameTracker,
+    TrackingParams,
+    downscale_factor,
+    downscale_rgbd,
+    rotation_angle_deg,
+    scale_intrinsics,
+)
 from edge_node.sources.base import Intrinsics, RGBDFrame
 from proto import Fragment
 
@@ -27,13 +42,43 @@ from proto import Fragment
 class EdgeParams(BaseModel):
     """Algorithm settings of an edge (the ``edge`` config section, minus its I/O)."""
 
+    # Frames per fragment. Longer fragments repeat fewer blocks (consecutive fragments overlap):
+    # on 7-Scenes, 150 frames, 2.63 MB at 20, 1.91 MB at 30, 1.68 MB at 40; 20 is kept because
+    # the cloud's registration and tests are tuned to it.
     fragment_frames: int = Field(20, ge=1, le=10_000)
+    # A fragment also closes once the camera is this far from its anchor (a fast camera would
+    # otherwise pile a large area, and drift, into one submap). Loose by default: neither the
+    # demo room (1.5 degrees a frame) nor 7-Scenes reaches it within 20 frames.
+    fragment_max_translation_m: float = Field(1.0, gt=0)
+    fragment_max_rotation_deg: float = Field(90.0, gt=0)
     orb_features: int = Field(500, ge=0, le=10_000)
     tracking: TrackingParams = Field(default_factory=TrackingParams)
     fusion: FusionParams = Field(default_factory=FusionParams)
     # Colour is only needed where the mesh samples it: voxels within this fraction of the
-    # truncation distance of the surface. Sending it there only cuts fragments ~2.7x.
-    color_band: float = Field(0.5, gt=0, le=1)
+    # truncation distance of the surface. Sending it there only cuts fragments ~2.7x. Marching
+    # cubes interpolates colour along edges that cross zero, whose ends lie within one voxel
+    # (0.25 of the 8 cm truncation at 2 cm voxels) of the surface: 0.375 keeps 1.5 voxels, and
+    # saves ~10 % of a 7-Scenes fragment against 0.5. Geometry (F-score) does not depend on it.
+    color_band: float = Field(0.375, gt=0, le=1)
+    # TSDF on the wire in steps of this many int8 units (still int8): the error is at most
+    # step/2 of 1/127 of sdf_trunc_m (step 4 at 8 cm: 1.26 mm, 0.063 voxel, well under Kinect
+    # noise) and the zstd-compressed TSDF shrinks ~18 % (7-Scenes). 1 keeps every level.
+    tsdf_step: int = Field(4, ge=1, le=16)
+    # Integrate at this width (input halved while wider; 0 = input resolution).
+    integrate_width_px: int = Field(320, ge=0)
+    # Keyframe selection for fusion: integrate a frame when it moved this far from the last
+    # integrated one, or when less than ``integrate_overlap`` of its depth falls inside that
+    # frame's view, or when ``integrate_max_gap_frames`` frames in a row were skipped.
+    integrate_translation_m: float = Field(0.03, ge=0)
+    integrate_rotation_deg: float = Field(3.0, ge=0)
+    integrate_overlap: float = Field(0.9, ge=0, le=1)
+    integrate_max_gap_frames: int = Field(2, ge=0)
+    # Edge cache (edge_node/cache.py): blocks whose content one of the last N fragments carried
+    # are hits (0: no cache). With ``cache_send_references`` they travel as references instead
+    # of voxels; off by default until the cloud resolves references (FragmentResolver.expand
+    # before CloudFusion.add_fragment), so hits are counted but every block is still sent.
+    cache_window_fragments: int = Field(8, ge=0, le=10_000)
+    cache_send_references: bool = False
 
 
 @dataclass
@@ -47,21 +92,132 @@ class _OpenFragment:
     kp_desc: list[np.ndarray] = field(default_factory=list)
     kp_frame: list[np.ndarray] = field(default_factory=list)
     lost: int = 0
+    T_frag_ref: np.ndarray | None = None  # pose of the last integrated frame
+    depth_ref_m: np.ndarray | None = None  # its depth at the integration resolution
+    skipped: int = 0  # frames skipped since then
+
+
+def step_tsdf(tsdf_q: np.ndarray, step: int) -> np.ndarray:
+    """int8 TSDF rounded to multiples of ``step`` (±127, free space and far side, stay exact).
+
+    Error at most ``step / 2`` units of ``1/127`` (plus the clip at ±127, which only moves
+    values towards ±1 that were within ``step / 2`` of it).
+    """
+    if step == 1:
+        return tsdf_q
+    t = np.rint(tsdf_q.astype(np.float32) / np.float32(step)) * np.float32(step)
+    t = np.clip(t, -127, 127).astype(np.int8)
+    plateau = (tsdf_q == 127) | (tsdf_q == -127)  # uniform blocks stay uniform
+    t[plateau] = tsdf_q[plateau]
+    return t
+
+
+def view_overlap(
+    depth_m: np.ndarray,
+    K: np.ndarray,
+    T_ref_cur: np.ndarray,
+    depth_ref_m: np.ndarray,
+    step_px: int = 8,
+    tol_m: float = 0.05,
+) -> float:
+    """Fraction of this frame's depth (sampled every ``step_px``) that the reference view saw.
+
+    A sample counts as seen when it projects inside the reference image onto a depth within
+    ``tol_m`` (or in front of it: occluded there, so nothing new). Both images share ``K``.
+    About 5000 samples at 640x480: well under a millisecond.
+    """
+    d = depth_m[::step_px, ::step_px]
+    v, u = np.nonzero(np.isfinite(d) & (d > 0))
+    if u.size == 0:
+        return 1.0
+    z = d[v, u].astype(np.float64)
+    x = ((u * step_px) - K[0, 2]) * z / K[0, 0]
+    y = ((v * step_px) - K[1, 2]) * z / K[1, 1]
+    p = np.stack([x, y, z], 1) @ T_ref_cur[:3, :3].T + T_ref_cur[:3, 3]
+    zr = p[:, 2]
+    front = zr > 1e-6
+    ur = np.full(zr.shape, -1, np.int64)
+    vr = np.full(zr.shape, -1, np.int64)
+    ur[front] = np.rint(p[front, 0] / zr[front] * K[0, 0] + K[0, 2]).astype(np.int64)
+    vr[front] = np.rint(p[front, 1] / zr[front] * K[1, 1] + K[1, 2]).astype(np.int64)
+    h, w = depth_ref_m.shape
+    inside = front & (ur >= 0) & (ur < w) & (vr >= 0) & (vr < h)
+    seen = np.zeros(zr.shape, bool)
+    dr = depth_ref_m[vr[inside], ur[inside]]
+    seen[inside] = np.isfinite(dr) & (dr > 0) & (zr[inside] >= dr - tol_m)
+    return float(seen.mean())
+
+
+def select_for_integration(
+    params: EdgeParams,
+    T_frag_cam: np.ndarray,
+    T_frag_ref: np.ndarray | None,
+    skipped_in_a_row: int,
+    overlap: float | None,
+) -> bool:
+    """Whether a tracked frame adds enough to be fused (``T_frag_ref``: last integrated frame)."""
+    if T_frag_ref is None or skipped_in_a_row >= params.integrate_max_gap_frames:
+        return True
+    T = np.linalg.inv(T_frag_ref) @ T_frag_cam
+    if np.linalg.norm(T[:3, 3]) >= params.integrate_translation_m:
+        return True
+    if rotation_angle_deg(T) >= params.integrate_rotation_deg:
+        return True
+    return overlap is not None and overlap < params.integrate_overlap
 
 
 @dataclass
 class EdgeStats:
+    """Counters of one pipeline (the edge service forwards them in its ``stats()``)."""
+
     frames: int = 0
     frames_integrated: int = 0
+    frames_skipped: int = 0  # tracked fine, but not fused: nothing new in view
     frames_lost: int = 0
     frames_recovered: int = 0
     keyframes: int = 0
     fragments: int = 0
-    frame_ms: list[float] = field(default_factory=list)
+    fragments_budget_closed: int = 0  # closed early: the next frame would exceed block_count
+    fragments_motion_closed: int = 0  # closed early: the camera left the anchor far behind
+    cache_accesses: int = 0
+    cache_hits: int = 0
+    cache_bytes_saved_raw: int = 0
+    # The last frames' times only: a long run must not grow the edge's memory.
+    frame_ms: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
     stage_ms: dict[str, float] = field(default_factory=dict)  # accumulated per stage
 
     def add_stage(self, name: str, ms: float) -> None:
         self.stage_ms[name] = self.stage_ms.get(name, 0.0) + ms
+
+    @property
+    def cache_hit_ratio(self) -> float:
+        """Edge-cache ``hits / accesses`` (0 before the first fragment closes)."""
+        return self.cache_hits / self.cache_accesses if self.cache_accesses else 0.0
+
+    def as_dict(self) -> dict[str, object]:
+        """The counters as plain values (frame times summarised, not listed)."""
+        ms = np.asarray(self.frame_ms, np.float64)
+        return {
+            "frames": self.frames,
+            "frames_integrated": self.frames_integrated,
+            "frames_skipped": self.frames_skipped,
+            "frames_lost": self.frames_lost,
+            "frames_recovered": self.frames_recovered,
+            "keyframes": self.keyframes,
+            "fragments": self.fragments,
+            "fragments_budget_closed": self.fragments_budget_closed,
+            "fragments_motion_closed": self.fragments_motion_closed,
+            "cache_accesses": self.cache_accesses,
+            "cache_hits": self.cache_hits,
+            "cache_hit_ratio": self.cache_hit_ratio,
+            "cache_bytes_saved_raw": self.cache_bytes_saved_raw,
+            "frame_ms_p50": float(np.percentile(ms, 50)) if ms.size else None,
+            "frame_ms_p95": float(np.percentile(ms, 95)) if ms.size else None,
+            "stage_ms_total": dict(self.stage_ms),
+        }
+
+
+PipelineStats = EdgeStats
 
 
 class EdgePipeline:
@@ -76,6 +232,9 @@ class EdgePipeline:
         self.volume = FragmentVolume(self.params.fusion)
         self.orb = OrbExtractor(self.params.orb_features, self.params.tracking.depth_max_m)
         self.stats = EdgeStats()
+        self.cache = BlockCache(self.params.cache_window_fragments, self.params.cache_send_references)
+        self._int_scale: int | None = None
+        self._K_int = self.K
         self._open: _OpenFragment | None = None
         self._next_seq = 0
         self.T_edge_cam_last = np.eye(4)
@@ -84,12 +243,17 @@ class EdgePipeline:
         """Consume one frame; returns the fragments it closed (zero or one)."""
         t0 = time.perf_counter()
         out: list[Fragment] = []
-        if self._open is not None and len(self._open.indices) >= self.params.fragment_frames:
-            out.append(self._close(final=False))
+        if self._open is not None:
+            if len(self._open.indices) >= self.params.fragment_frames:
+                out.append(self._close(final=False))
+            elif self._moved_far(self._open.T_frag_cam[-1]):
+                out.append(self._close(final=False))
+                self.stats.fragments_motion_closed += 1
 
+        t_track = time.perf_counter()  # closing a fragment is counted as "pack", not here
         res = self.tracker.track(frame.color, frame.depth_m)
         t1 = time.perf_counter()
-        self.stats.add_stage("track", (t1 - t0) * 1e3)
+        self.stats.add_stage("track", (t1 - t_track) * 1e3)
         T_edge_cam = res.T_world_cam
         self.T_edge_cam_last = T_edge_cam
         if self._open is None:
@@ -103,8 +267,37 @@ class EdgePipeline:
         frag.T_frag_cam.append(T_frag_cam)
 
         if res.ok:
-            self.volume.integrate(frame.depth_m, frame.color, self.K, T_frag_cam)
-            self.stats.frames_integrated += 1
+            if self._int_scale is None:
+                self._int_scale = downscale_factor(frame.depth_m.shape[1], self.params.integrate_width_px)
+                self._K_int = scale_intrinsics(self.K, self._int_scale)
+            color, depth = downscale_rgbd(frame.color, frame.depth_m, self._int_scale)
+            overlap = None
+            if frag.T_frag_ref is not None and frag.depth_ref_m is not None:
+                T_ref_cur = np.linalg.inv(frag.T_frag_ref) @ T_frag_cam
+                overlap = view_overlap(depth, self._K_int, T_ref_cur, frag.depth_ref_m, step_px=4)
+            if res.recovered or select_for_integration(
+                self.params, T_frag_cam, frag.T_frag_ref, frag.skipped, overlap
+            ):
+                try:
+                    self.volume.integrate(depth, color, self._K_int, T_frag_cam)
+                except BlockBudgetExceededError:
+                    # Close by byte budget: this frame starts the next fragment (anchored here).
+                    if len(frag.indices) == 1:
+                        raise  # one frame alone exceeds the budget: block_count is too small
+                    frag.indices.pop()
+                    frag.timestamps.pop()
+                    frag.T_frag_cam.pop()
+                    out.append(self._close(final=False))
+                    res.keyframe = True
+                    self.stats.fragments_budget_closed += 1
+                    frag = self._restart_with(frame, T_edge_cam)
+                    T_frag_cam = np.eye(4)
+                    self.volume.integrate(depth, color, self._K_int, T_frag_cam)
+                frag.T_frag_ref, frag.depth_ref_m, frag.skipped = T_frag_cam, depth, 0
+                self.stats.frames_integrated += 1
+            else:
+                frag.skipped += 1
+                self.stats.frames_skipped += 1
         else:
             frag.lost += 1
             self.stats.frames_lost += 1
@@ -125,6 +318,23 @@ class EdgePipeline:
         self.stats.frames_recovered += int(res.recovered)
         self.stats.frame_ms.append((t3 - t0) * 1e3)
         return out
+
+    def _moved_far(self, T_frag_cam: np.ndarray) -> bool:
+        p = self.params
+        return bool(
+            np.linalg.norm(T_frag_cam[:3, 3]) >= p.fragment_max_translation_m
+            or rotation_angle_deg(T_frag_cam) >= p.fragment_max_rotation_deg
+        )
+
+    def _restart_with(self, frame: RGBDFrame, T_edge_cam: np.ndarray) -> _OpenFragment:
+        """Open a fragment anchored at ``frame`` that already holds it (after an early close)."""
+        frag = _OpenFragment(self._next_seq, T_edge_cam.copy())
+        self._next_seq += 1
+        frag.indices.append(frame.index)
+        frag.timestamps.append(frame.timestamp_s)
+        frag.T_frag_cam.append(np.eye(4))
+        self._open = frag
+        return frag
 
     def finish(self, frames_total: int | None = None) -> Fragment | None:
         """Close the open fragment as the last of this edge's stream.
@@ -169,6 +379,13 @@ class EdgePipeline:
         q = quantise(blocks)
         far = np.abs(q.tsdf_q.astype(np.int16)) >= round(self.params.color_band * 127)
         q.color_q[far] = 0
+        q.tsdf_q = step_tsdf(q.tsdf_q, self.params.tsdf_step)
+        split = self.cache.split(frag.seq, q)
+        self.stats.cache_accesses += len(q.keys)
+        self.stats.cache_hits += split.hits
+        self.stats.cache_bytes_saved_raw += split.bytes_saved_raw
+        refs = split.ref_keys.shape[0] > 0
+        q = split.send
         if frag.kp_xyz:
             kp_xyz = np.concatenate(frag.kp_xyz)
             kp_desc = np.concatenate(frag.kp_desc)
@@ -198,6 +415,9 @@ class EdgePipeline:
             frames_total=(frames_total if frames_total is not None else self.stats.frames) if final else None,
             tracking_lost_frames=frag.lost,
             created_unix_s=time.time(),
+            cached_block_keys=split.ref_keys if refs else None,
+            cached_block_src_seq=split.ref_src_seq if refs else None,
+            cached_block_src_keys=split.ref_src_keys if refs else None,
         )
         self.volume.reset()
         self._open = None

@@ -19,6 +19,7 @@ __all__ = [
     "edge_id_from_key",
     "node_id_from_key",
     "parse_fragment_key",
+    "parse_relay_fragment_key",
     "validate_segment",
 ]
 
@@ -73,6 +74,41 @@ class Keys:
     def frames_all(self) -> str:
         """Every edge's offloaded frames."""
         return f"{self.prefix}/edge/*/frames"
+
+    def peer_frames(self, origin_id: str, peer_id: str) -> str:
+        """Frames ``origin_id`` offloads to peer edge ``peer_id`` (placement ``peer:<peer_id>``).
+
+        Under the origin's own ``edge/<origin>/`` so that the access control's "an edge puts only
+        under its own keys" still holds; the cloud's ``edge/*/frames`` does not match it.
+        """
+        o = validate_segment(origin_id, "origin_id")
+        return f"{self.prefix}/edge/{o}/peer/{validate_segment(peer_id, 'peer_id')}/frames"
+
+    def peer_frames_for(self, peer_id: str) -> str:
+        """Every edge's frames offloaded to ``peer_id`` (what that peer subscribes to)."""
+        return f"{self.prefix}/edge/*/peer/{validate_segment(peer_id, 'peer_id')}/frames"
+
+    def peer_probe(self, origin_id: str) -> str:
+        """Where an edge puts a probe payload to measure its local-network rate (nobody listens)."""
+        return f"{self.prefix}/edge/{validate_segment(origin_id, 'origin_id')}/peer-probe"
+
+    def peer_done(self, peer_id: str, origin_id: str) -> str:
+        """Where peer ``peer_id`` tells ``origin_id`` that an offload session is closed."""
+        p = validate_segment(peer_id, "peer_id")
+        return f"{self.prefix}/edge/{p}/peer/{validate_segment(origin_id, 'origin_id')}/done"
+
+    def peer_done_for(self, origin_id: str) -> str:
+        """Every peer's session-closed messages for ``origin_id`` (what the origin subscribes to)."""
+        return f"{self.prefix}/edge/*/peer/{validate_segment(origin_id, 'origin_id')}/done"
+
+    def relay_fragment(self, peer_id: str, origin_id: str, seq: int) -> str:
+        """Fragment ``seq`` of ``origin_id``'s stream, fused and published by peer ``peer_id``."""
+        p = validate_segment(peer_id, "peer_id")
+        return f"{self.prefix}/edge/{p}/relay/{validate_segment(origin_id, 'origin_id')}/fragment/{_seq(seq)}"
+
+    def relay_fragments_all(self) -> str:
+        """Every relayed fragment (the cloud subscribes here as well as to ``fragments_all``)."""
+        return f"{self.prefix}/edge/*/relay/*/fragment/*"
 
     def telemetry(self, node_id: str) -> str:
         """Telemetry of ``node_id``."""
@@ -147,6 +183,23 @@ def parse_fragment_key(key: str) -> tuple[str, str, int]:
     if _SEQ.fullmatch(parts[6]) is None:
         raise BadKey(f"fragment key {key!r} has seq {parts[6]!r}, not a canonical non-negative integer")
     return parts[2], edge_id, int(parts[6])
+
+
+def parse_relay_fragment_key(key: str) -> tuple[str, str, str, int]:
+    """``edgerecon/v1/<site>/edge/<peer>/relay/<origin>/fragment/<seq>`` -> ``(site, peer, origin, seq)``."""
+    parts = _split(key)
+    if len(parts) != 9 or parts[3] != "edge" or parts[5] != "relay" or parts[7] != "fragment":
+        raise BadKey(
+            f"key {key!r} is not a relayed fragment key "
+            f"({ROOT}/<site>/edge/<peer>/relay/<origin>/fragment/<seq>)"
+        )
+    peer_id = validate_segment(parts[4], "peer_id")
+    origin_id = validate_segment(parts[6], "origin_id")
+    if _SEQ.fullmatch(parts[8]) is None:
+        raise BadKey(
+            f"relayed fragment key {key!r} has seq {parts[8]!r}, not a canonical non-negative integer"
+        )
+    return parts[2], peer_id, origin_id, int(parts[8])
 
 
 def node_id_from_key(key: str) -> str:

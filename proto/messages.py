@@ -267,9 +267,29 @@ class Fragment(Message):
     frames_total: NonNegInt | None = None
     tracking_lost_frames: NonNegInt = 0
     created_unix_s: NonNegFloat
+    # Delta updates (edge_node/cache.py): blocks of this fragment whose quantised content an
+    # earlier fragment of this edge already carried. Block ``cached_block_keys[i]`` (a key in
+    # this fragment) equals block ``cached_block_src_keys[i]`` of fragment
+    # ``cached_block_src_seq[i]`` (< seq); rebuild with ``edge_node.cache.resolve_cached_blocks``.
+    # All three absent, or all present with the same length.
+    cached_block_keys: Annotated[np.ndarray, Array("int32", (None, 3))] | None = None
+    cached_block_src_seq: Annotated[np.ndarray, Array("int32", (None,))] | None = None
+    cached_block_src_keys: Annotated[np.ndarray, Array("int32", (None, 3))] | None = None
 
     @model_validator(mode="after")
     def _check_consistency(self) -> Fragment:
+        cached = (self.cached_block_keys, self.cached_block_src_seq, self.cached_block_src_keys)
+        if any(c is not None for c in cached):
+            if any(c is None for c in cached):
+                raise _array_mismatch("cached_block_keys, _src_seq and _src_keys go together")
+            m = self.cached_block_keys.shape[0]
+            if self.cached_block_src_seq.shape[0] != m or self.cached_block_src_keys.shape[0] != m:
+                raise _array_mismatch("cached_block_keys, _src_seq and _src_keys differ in length")
+            if m and (self.cached_block_src_seq.min() < 0 or self.cached_block_src_seq.max() >= self.seq):
+                raise _array_mismatch("cached_block_src_seq must name earlier fragments (0..seq-1)")
+            both = np.concatenate([self.block_keys, self.cached_block_keys])
+            if m and np.unique(both, axis=0).shape[0] != both.shape[0]:
+                raise _array_mismatch("cached_block_keys repeat a key of block_keys or of themselves")
         R = self.block_resolution
         n = self.block_keys.shape[0]
         for name in ("tsdf_q", "weight_q", "color_q"):
@@ -335,6 +355,9 @@ class Telemetry(Message):
     placement: Placement = "local"
     fps_target: PosFloat | None = None
     offload_frame_bytes: NonNegFloat | None = None  # measured JPEG+PNG size of one frame
+    fragment_bytes_per_frame: NonNegFloat | None = None  # measured, while fusing locally
+    frames_left: NonNegInt | None = None  # own frames still to come (a peer's own load)
+    lan_rate_bps: NonNegFloat | None = None  # measured rate to peer edges (local network)
 
 
 class Decision(Message):

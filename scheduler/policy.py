@@ -68,6 +68,9 @@ PEER_PREFIX = "peer:"
 # Slack on "≤" comparisons of times and capacities, so that a value equal to the limit up to
 # floating-point rounding counts as meeting it.
 _REL_EPS = 1e-9
+# Added to the infeasibility of leaving an infeasible current placement within its dwell time
+# when no option keeps up: larger than any overload (capped at 1e6 periods).
+_DWELL_PENALTY = 2e6
 
 
 class PolicyError(ValueError):
@@ -99,7 +102,8 @@ class EdgeObservation:
     ``t_exec_local_s`` is the measured per-frame local work time on this device at
     ``current_frequency_hz``; ``frame_bytes_offload`` the compressed bytes per frame if its frames
     are offloaded; ``fragment_bytes_per_frame`` the fragment bytes per frame when it fuses
-    locally; ``t_encode_s`` the measured time to compress one frame for offloading.
+    locally; ``t_encode_s`` the measured time to compress one frame for offloading;
+    ``lan_rate_bps`` the measured rate to peer edges, when it differs from the uplink's.
     """
 
     edge_id: str
@@ -114,6 +118,7 @@ class EdgeObservation:
     battery_pct: float | None
     unix_s: float
     t_encode_s: float = 0.0
+    lan_rate_bps: float | None = None
 
     def __post_init__(self) -> None:
         _check_id("edge_id", self.edge_id)
@@ -127,6 +132,8 @@ class EdgeObservation:
         _finite("rtt_s", self.rtt_s)
         _finite("unix_s", self.unix_s, minimum=-math.inf)
         _finite("t_encode_s", self.t_encode_s)
+        if self.lan_rate_bps is not None:
+            _finite("lan_rate_bps", self.lan_rate_bps, strict=True)
         if self.battery_pct is not None:
             _finite("battery_pct", self.battery_pct)
             if self.battery_pct > 100:
@@ -309,7 +316,10 @@ def evaluate_option(
         if kind == "peer" and target.target_id == edge.edge_id:
             raise PolicyError(f"edge {edge.edge_id!r} cannot offload to itself")
         data_bytes = edge.frame_bytes_offload
-        rate_bps = min(edge.link_rate_bps, target.link_rate_bps)
+        # Frames to a peer cross the local network when the edge has measured one; the cloud is
+        # behind the edge's uplink.
+        edge_rate = edge.lan_rate_bps if kind == "peer" and edge.lan_rate_bps else edge.link_rate_bps
+        rate_bps = min(edge_rate, target.link_rate_bps)
         t_tx = transfer_time_s(data_bytes, rate_bps)
         t_target = target.t_exec_s_per_frame
         latency = latency_s(data_bytes, rate_bps, edge.t_encode_s + t_target) + edge.rtt_s
@@ -565,6 +575,31 @@ def _candidates(options: Sequence[OptionCost], keys: Sequence[Key]) -> list[_Can
     ]
 
 
+def _no_offload_chains(
+    edges: Sequence[EdgeObservation], options: Sequence[Sequence[OptionCost]], chosen: list[int]
+) -> list[int]:
+    """A peer that takes another edge's frames fuses its own frames itself.
+
+    The per-edge options cannot see chains or cycles (A -> peer B while B -> peer A). Offloads
+    are accepted in order of their saving against local; one that would offload a peer already
+    serving, or offload to an edge already offloading, falls back to local.
+    """
+    by_saving = sorted(range(len(edges)), key=lambda k: options[k][chosen[k]].cost - options[k][0].cost)
+    offloading: set[str] = set()
+    serving: set[str] = set()
+    for k in by_saving:
+        option = options[k][chosen[k]]
+        if option.placement == LOCAL:
+            continue
+        if edges[k].edge_id in serving or option.target_id in offloading:
+            chosen[k] = 0
+            continue
+        offloading.add(edges[k].edge_id)
+        if option.placement.startswith(PEER_PREFIX) and option.target_id is not None:
+            serving.add(option.target_id)
+    return chosen
+
+
 def assign(
     edges: Iterable[EdgeObservation],
     targets: Iterable[TargetObservation],
@@ -632,6 +667,13 @@ class Scheduler:
     feasibility, so capacity is still respected across edges.
 
     With more than one fresh cloud target, the most recently heard one is used.
+
+    When no option of an edge keeps up (a weak device on a slow link, a loaded host), the
+    option closest to keeping up is taken (smallest bottleneck in frame periods; a target
+    without enough spare capacity counts as delivering its spare rate), held for the dwell
+    time and changed only past the hysteresis margin, instead of always falling back to
+    local. A peer that takes another edge's frames fuses its own frames locally (no chains or
+    cycles of offloads).
     """
 
     def __init__(
@@ -737,6 +779,8 @@ class Scheduler:
             exact_max_edges=self.exact_max_edges,
             exact_max_combinations=self.exact_max_combinations,
         )
+        chosen = self._overloaded_offloads(edges, options, list(chosen), targets)
+        chosen = _no_offload_chains(edges, options, chosen)
         decisions: dict[str, Decision] = {}
         for edge, opts, j in zip(edges, options, chosen, strict=True):
             decisions[edge.edge_id] = self._decision(edge, opts, opts[j], now_s)
@@ -745,20 +789,77 @@ class Scheduler:
     def _candidates(
         self, edge: EdgeObservation, opts: Sequence[OptionCost], now_s: float
     ) -> list[_Candidate]:
-        # Key per option: (infeasible, leaves the current placement before min_dwell_s, cost with
-        # the current placement discounted by the hysteresis margin).
+        # Key per option: (infeasibility, leaves the current placement before min_dwell_s, cost
+        # with the current placement discounted by the hysteresis margin). Infeasibility is 0
+        # for an option that keeps up, else 1 + its bottleneck in frame periods: when nothing
+        # keeps up (a loaded machine, a weak device on a slow link) the option closest to
+        # keeping up is taken rather than always local. An offload that lacks target capacity
+        # is still refused by the capacity constraint.
+        period_s = edge.frame_period_s
+
+        def infeasibility(o: OptionCost) -> float:
+            return 0.0 if o.feasible else 1.0 + min(o.bottleneck_s / period_s, 1e6)
+
         current = self._current_option(edge.edge_id, opts)
-        if current is None or not current.feasible:
-            keys = [(0.0 if o.feasible else 1.0, 0.0, o.cost) for o in opts]
+        # An infeasible current placement is left at once for a feasible one; when none keeps
+        # up, the current one is held like a feasible one (hysteresis and dwell apply to its
+        # overload too), so that noisy measurements on a loaded machine do not make it flap.
+        if current is None or (not current.feasible and any(o.feasible for o in opts)):
+            keys = [(infeasibility(o), 0.0, o.cost) for o in opts]
         else:
             dwelling = now_s - self._held_since_s[edge.edge_id] < self.min_dwell_s
             keys = []
             for o in opts:
                 if o.placement == current.placement:
-                    keys.append((0.0, 0.0, o.cost * (1.0 - self.hysteresis)))
+                    held = infeasibility(o) * (1.0 - self.hysteresis) if not o.feasible else 0.0
+                    keys.append((held, 0.0, o.cost * (1.0 - self.hysteresis)))
+                elif current.feasible:
+                    keys.append((infeasibility(o), 1.0 if dwelling else 0.0, o.cost))
                 else:
-                    keys.append((0.0 if o.feasible else 1.0, 1.0 if dwelling else 0.0, o.cost))
-        return _candidates(opts, keys)
+                    # Nothing keeps up: within the dwell time the current placement is kept.
+                    keys.append((infeasibility(o) + (_DWELL_PENALTY if dwelling else 0.0), 0.0, o.cost))
+        return [(key, o.target_id, i) for i, (o, key) in enumerate(zip(opts, keys, strict=True))]
+
+    def _overloaded_offloads(
+        self,
+        edges: Sequence[EdgeObservation],
+        options: Sequence[Sequence[OptionCost]],
+        chosen: list[int],
+        targets: Sequence[TargetObservation],
+    ) -> list[int]:
+        """For an edge left with no placement that keeps up, allow a target without enough spare
+        capacity when it is still closer to keeping up: it then delivers ``spare_fps``, i.e.
+        one frame per ``1/spare_fps``, against the chosen option's bottleneck (the current
+        placement's discounted by the hysteresis margin). Targets' spare shrinks as they are
+        used, so capacity is still shared out, and a full target (no spare) is never taken."""
+        used: dict[str, float] = {}
+        for edge, opts, j in zip(edges, options, chosen, strict=True):
+            if opts[j].target_id is not None:
+                used[opts[j].target_id] = used.get(opts[j].target_id, 0.0) + edge.fps_target
+        spare = {t.target_id: t.spare_fps for t in targets}
+        for k, (edge, opts) in enumerate(zip(edges, options, strict=True)):
+            picked = opts[chosen[k]]
+            if picked.feasible:
+                continue
+            margin = (1.0 - self.hysteresis) if picked.placement == self._placement.get(edge.edge_id) else 1.0
+            best_j, best_s = chosen[k], picked.bottleneck_s * margin
+            for j, o in enumerate(opts):
+                if o.target_id is None or j == chosen[k]:
+                    continue
+                left = spare.get(o.target_id, 0.0) - used.get(o.target_id, 0.0)
+                if left <= 0:
+                    continue
+                effective_s = max(o.bottleneck_s, 1.0 / left)
+                if effective_s < best_s:
+                    best_j, best_s = j, effective_s
+            if best_j != chosen[k]:
+                if picked.target_id is not None:
+                    used[picked.target_id] -= edge.fps_target
+                tid = opts[best_j].target_id
+                assert tid is not None
+                used[tid] = used.get(tid, 0.0) + edge.fps_target
+                chosen[k] = best_j
+        return chosen
 
     def _current_option(self, edge_id: str, opts: Sequence[OptionCost]) -> OptionCost | None:
         placement = self._placement.get(edge_id)
@@ -778,7 +879,11 @@ class Scheduler:
         feasible = [o for o in opts if o.feasible]
         best = min(feasible, key=lambda o: o.cost) if feasible else opts[0]
         if not chosen.feasible:
-            reason = f"no feasible placement, local fallback: {chosen.reason}"
+            reason = (
+                f"no feasible placement, local fallback: {chosen.reason}"
+                if chosen.placement == LOCAL
+                else f"no feasible placement, {chosen.placement} is closest to keeping up: {chosen.reason}"
+            )
         elif previous is None:
             reason = f"first decision: {chosen.placement} at cost {chosen.cost:.4g}"
             if best.placement != chosen.placement:

@@ -296,6 +296,31 @@ def bench_casestudy(
     _bench(lambda: run_casestudy(json_out, quick=quick, quiet=quiet))
 
 
+@bench_app.command("placement")
+def bench_placement(
+    scenario: Annotated[
+        str,
+        typer.Option(
+            "--scenario",
+            help="weak-edge-fast-link, strong-edge-slow-link, low-battery, two-edges-one-idle-peer, "
+            "link-drops-mid-run, or all",
+        ),
+    ],
+    json_out: Annotated[Path, typer.Option("--json", help="write the figures here")] = Path(
+        "bench-placement.json"
+    ),
+    frames: Annotated[int | None, typer.Option(help="frames per scenario (default: its own)", min=2)] = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Each fixed placement (local, peer, cloud) and the scheduler on the same frames, emulated links."""
+    from bench.placement import PlacementBenchError, run_placement_bench
+
+    try:
+        _bench(lambda: run_placement_bench(scenario, json_out, frames=frames, quiet=quiet))
+    except PlacementBenchError as e:
+        _fail(str(e))
+
+
 def _bench(fn) -> None:
     from edge_node.sources import SourceError
 

@@ -11,7 +11,6 @@ import os
 import queue
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,8 +20,6 @@ import zenoh
 
 from cloud_node.fusion import CloudFusion
 from cloud_node.store import FragmentStore
-from edge_node.offload import FrameDecodeError, decode_frame
-from edge_node.pipeline import EdgePipeline
 from edge_node.sources.tum import write_tum_trajectory
 from proto import (
     Ack,
@@ -30,25 +27,17 @@ from proto import (
     FramePacket,
     MeshBlob,
     MeshUpdate,
-    OffloadDone,
     OffloadEnd,
     ProtoError,
     Telemetry,
     decode,
     encode,
 )
-from proto.keys import parse_fragment_key
+from proto.keys import parse_fragment_key, parse_relay_fragment_key
 from scheduler.profiles import load_profile
 from services.config import Settings
+from services.offload_worker import OffloadWorkers
 from services.runtime import BLOCK, Node, cpu_load
-
-
-@dataclass
-class _OffloadWorker:
-    session: int
-    pipeline: EdgePipeline
-    next_packet: int = 0
-    gaps: int = 0
 
 
 class CloudNode(Node):
@@ -77,10 +66,11 @@ class CloudNode(Node):
         self.device = load_profile(cs.profile)
         # Frames offloaded by edges: tracked and fused here with the edge's own pipeline code.
         self.frames_inbox: queue.Queue[FramePacket | OffloadEnd] = queue.Queue(maxsize=256)
-        self.workers: dict[str, _OffloadWorker] = {}
-        self.frames_received = 0
+        self.workers = OffloadWorkers(
+            settings.edge.params, self._ingest_local, self.log, resume_seq=self._held_next_seq
+        )
         self.frames_rejected = 0
-        self.offload_frame_ms: list[float] = []
+        self.offload_msg_ms: list[float] = []  # wall time per offloaded message in the worker
         self.refine_history: list[dict] = []
         self.busy_s = 0.0  # time spent fusing, registering and meshing (for the energy model)
         self._lock = threading.Lock()
@@ -104,6 +94,21 @@ class CloudNode(Node):
         except ProtoError as e:
             self._reject(key, str(e), None)
             return
+        self._ingest_fragment(sample, key, edge_id, seq, t_recv)
+
+    def _on_relay_fragment(self, sample: zenoh.Sample) -> None:
+        """A fragment a peer edge fused from frames another edge offloaded to it (``peer:``)."""
+        key = str(sample.key_expr)
+        t_recv = time.time()
+        try:
+            _site, _peer_id, edge_id, seq = parse_relay_fragment_key(key)
+        except ProtoError as e:
+            self._reject(key, str(e), None)
+            return
+        # Acked to the origin edge, whose stream it belongs to (the peer listens there too).
+        self._ingest_fragment(sample, key, edge_id, seq, t_recv)
+
+    def _ingest_fragment(self, sample: zenoh.Sample, key: str, edge_id: str, seq: int, t_recv: float) -> None:
         try:
             frag = decode(sample.payload.to_bytes(), Fragment, limits=self.limits)
         except ProtoError as e:
@@ -138,86 +143,41 @@ class CloudNode(Node):
         self.frames_inbox.put(msg)  # blocks when full: back-pressure to the edge
 
     def _ingest_local(self, frag: Fragment) -> None:
-        """A fragment made here from offloaded frames: stored and fused like a received one."""
+        """A fragment made here from offloaded frames: stored, then fused by the main thread like
+        a received one (the offload worker thread never touches the map)."""
         payload = encode(frag, limits=self.limits)
         if self.store.put(frag.edge_id, frag.seq, payload):
-            self._fuse(frag, time.time())
+            self.inbox.put((frag, time.time()))  # blocks when full: the main thread drains it
 
-    def _work_frames(self, budget_s: float) -> bool:
-        """Process offloaded frames for up to ``budget_s``; True if any work was done."""
-        t_end = time.perf_counter() + budget_s
-        worked = False
-        while time.perf_counter() < t_end:
+    def _held_next_seq(self, edge_id: str) -> int | None:
+        """Resume after the fragments held for ``edge_id`` (an offload session unknown here)."""
+        held = self.fusion.edges.get(edge_id)
+        return max(held.fragments) + 1 if held is not None and held.fragments else None
+
+    def _offload_loop(self) -> None:
+        """The offload worker thread: tracks and fuses offloaded frames into fragments.
+
+        Apart from the main thread, so that the map's registration, pose-graph optimisation and
+        meshing never stall an edge's frames (and a session's close waits only for its frames).
+        """
+        while not self.stop.is_set():
             try:
-                msg = self.frames_inbox.get_nowait()
+                msg = self.frames_inbox.get(timeout=0.2)
             except queue.Empty:
-                break
-            worked = True
+                continue
             t0 = time.perf_counter()
-            if isinstance(msg, FramePacket):
-                self._work_packet(msg)
-            else:
-                self._work_end(msg)
-            self.busy_s += time.perf_counter() - t0
-        return worked
-
-    def _work_packet(self, pkt: FramePacket) -> None:
-        edge_id = pkt.meta.edge_id
-        try:
-            frame = decode_frame(pkt)
-        except FrameDecodeError as e:
-            self.frames_rejected += 1
-            self.log.warning("offloaded frame refused: %s", e)
-            return
-        w = self.workers.get(edge_id)
-        if pkt.fragment_seq_start is not None or w is None or w.session != pkt.session:
-            w = self.workers[edge_id] = _OffloadWorker(
-                pkt.session, EdgePipeline(edge_id, frame.intrinsics, self.settings.edge.params)
-            )
-            w.pipeline.next_seq = pkt.fragment_seq_start or 0
-            if pkt.T_edge_cam_ref is not None:
-                w.pipeline.resume(frame.color, frame.depth_m, pkt.T_edge_cam_ref, w.pipeline.next_seq)
-                return
-        self.frames_received += 1
-        if pkt.seq != w.next_packet and w.next_packet:
-            w.gaps += abs(pkt.seq - w.next_packet)
-        w.next_packet = pkt.seq + 1
-        t0 = time.perf_counter()
-        for frag in w.pipeline.process(frame):
-            self._ingest_local(frag)
-        self.offload_frame_ms.append((time.perf_counter() - t0) * 1e3)
-
-    def _work_end(self, end: OffloadEnd) -> None:
-        w = self.workers.get(end.edge_id)
-        if w is None or w.session != end.session:
-            # Nothing was offloaded in that session (or we restarted): resume after what we hold.
-            held = self.fusion.edges.get(end.edge_id)
-            next_seq = max(held.fragments) + 1 if held is not None and held.fragments else 0
-            done = OffloadDone(
-                edge_id=end.edge_id,
-                session=end.session,
-                next_fragment_seq=next_seq,
-                frames_processed=0,
-                frames_lost=end.frames_sent,
-            )
-            self.log.error("offload session %d of %s unknown here", end.session, end.edge_id)
-        else:
-            frag = (
-                w.pipeline.finish(frames_total=end.frames_total) if end.end_of_stream else w.pipeline.flush()
-            )
-            if frag is not None:
-                self._ingest_local(frag)
-            done = OffloadDone(
-                edge_id=end.edge_id,
-                session=end.session,
-                next_fragment_seq=w.pipeline.next_seq,
-                frames_processed=w.pipeline.stats.frames,
-                frames_lost=w.pipeline.stats.frames_lost + w.gaps,
-                T_edge_cam_last=w.pipeline.T_edge_cam_last,
-            )
-            del self.workers[end.edge_id]
-        assert self.session is not None
-        self.session.put(self.keys.ack(end.edge_id), encode(done), congestion_control=BLOCK)
+            try:
+                done = self.workers.handle(msg)
+            except Exception:  # one bad frame must not end the worker
+                self.log.exception("offloaded frame failed")
+                continue
+            dt = time.perf_counter() - t0
+            with self._lock:
+                self.busy_s += dt
+                self.offload_msg_ms.append(dt * 1e3)
+            if done is not None:
+                assert self.session is not None
+                self.session.put(self.keys.ack(done.edge_id), encode(done), congestion_control=BLOCK)
 
     def _telemetry(self) -> None:
         tel = Telemetry(
@@ -229,7 +189,7 @@ class CloudNode(Node):
             queue_depth=self.inbox.qsize() + self.frames_inbox.qsize(),
             frames_behind=0,
             exec_ms={"fragment": float(np.mean(self.fusion.fuse_ms[-20:])) if self.fusion.fuse_ms else 0.0}
-            | ({"frame": float(np.mean(self.offload_frame_ms[-30:]))} if self.offload_frame_ms else {}),
+            | ({"frame": float(np.mean(self.offload_msg_ms[-30:]))} if self.offload_msg_ms else {}),
             link_rate_bps=None,
             rtt_ms=None,
             battery_pct=None,
@@ -339,17 +299,18 @@ class CloudNode(Node):
         self._reload()
         ents = [
             s.declare_subscriber(self.keys.fragments_all(), self._on_fragment),
+            s.declare_subscriber(self.keys.relay_fragments_all(), self._on_relay_fragment),
             s.declare_subscriber(self.keys.frames_all(), self._on_frames),
             s.declare_queryable(self.keys.mesh(), self._on_mesh_query),
             s.declare_queryable(self.keys.control(self.node_id, "finalize"), self._on_finalize),
         ]
         interval = self.settings.cloud.mesh_interval_s
         self.every(self.settings.telemetry_interval_s, self._telemetry)
+        worker = threading.Thread(target=self._offload_loop, daemon=True, name="cloud-offload")
+        worker.start()
         while not self.stop.is_set():
-            if self._work_frames(0.5):
-                self._fusion_stats = self.fusion.stats() | {"all_complete": self.fusion.all_complete()}
             try:
-                frag, t_recv = self.inbox.get(timeout=0.05 if not self.frames_inbox.empty() else 0.2)
+                frag, t_recv = self.inbox.get(timeout=0.2)
                 self._fuse(frag, t_recv)
                 continue_draining = not self.inbox.empty()
             except queue.Empty:
@@ -385,12 +346,13 @@ class CloudNode(Node):
             "fragments_rejected": self.rejected,
             "fragments_duplicate": self.duplicates,
             "fragments_reloaded": self.reloaded,
-            "frames_offloaded_received": self.frames_received,
-            "frames_offloaded_rejected": self.frames_rejected,
-            "offload_frame_ms_p50": float(np.median(self.offload_frame_ms))
-            if self.offload_frame_ms
+            "frames_offloaded_received": self.workers.frames_received,
+            "frames_offloaded_rejected": self.frames_rejected + self.workers.frames_rejected,
+            "offload_frame_ms_p50": float(np.median(self.workers.frame_ms))
+            if self.workers.frame_ms
             else None,
-            "offload_sessions_open": len(self.workers),
+            "offload_sessions_open": len(self.workers.sessions),
+            "offload_busy_s": self.workers.busy_s,
             "last_reject_reason": self.last_reject_reason,
             "inbox": self.inbox.qsize(),
             "mesh": self.mesh_info,

@@ -54,6 +54,7 @@ class EdgeSection(BaseModel):
     stop: int | None = Field(None, ge=1)
     stride: int = Field(1, ge=1)
     realtime: bool = Field(False, description="pace frames at the source's frame rate")
+    serve_only: bool = Field(False, description="read no frames: only fuse frames peers offload here")
     profile: str = "bench-host"
     ack_timeout_s: float = Field(2.0, gt=0)
     outbox_memory_bytes: int = Field(64 * 1024 * 1024, ge=0, description="unacked bytes kept in memory")
@@ -62,7 +63,43 @@ class EdgeSection(BaseModel):
     offload_done_timeout_s: float = Field(60.0, gt=0)
     decision_timeout_s: float = Field(6.0, gt=0, description="no decision this long: fall back to local")
     drain_timeout_s: float = Field(120.0, gt=0)
+    drop_behind_s: float | None = Field(
+        None,
+        gt=0,
+        description="realtime only: drop a frame (counted in frames_dropped) when the edge is more "
+        "than this late for it, like a camera driver's full queue (0.5 suits a live camera); "
+        "None (default) never drops, so that a replay fuses every frame however loaded the host",
+    )
+    link_rate_limit_bps: float | None = Field(
+        None, gt=0, description="emulated uplink: token bucket on every payload this edge puts"
+    )
+    link_rate_schedule: list[tuple[float, float]] = Field(
+        default_factory=list,
+        description="mid-run link changes [(t_s, bps), ...], t_s from the first frame",
+    )
+    lan_rate_limit_bps: float | None = Field(
+        None,
+        gt=0,
+        description="emulated local network to peer edges (frames offloaded to a peer); "
+        "None: peers are reached over the uplink's limit",
+    )
+    link_burst_bytes: int = Field(1500, ge=1, description="token bucket depth (one MTU: no burst credit)")
+    cpu_share: float = Field(
+        1.0, gt=0, le=1, description="emulated weak CPU: duty-cycle throttle, busy s / (busy + stall) s"
+    )
+    cpu_affinity: list[int] | None = Field(None, description="pin the edge process to these CPUs")
+    battery_pct: float | None = Field(
+        None, ge=0, le=100, description="emulated battery level reported in telemetry"
+    )
     params: EdgeParams = Field(default_factory=EdgeParams)
+
+    @field_validator("link_rate_schedule")
+    @classmethod
+    def _schedule(cls, v: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        for t_s, bps in v:
+            if t_s < 0 or bps <= 0:
+                raise ValueError(f"link_rate_schedule entry ({t_s}, {bps}) needs t_s >= 0 and bps > 0")
+        return sorted(v)
 
 
 class RefineSection(BaseModel):
@@ -97,6 +134,7 @@ class SchedulerSection(BaseModel):
     min_dwell_s: float = Field(2.0, ge=0)
     stale_after_s: float = Field(5.0, gt=0)
     decide_interval_s: float = Field(0.5, gt=0)
+    peers: bool = Field(True, description="offer every edge as a peer target (placement peer:<id>)")
     fixed_placement: str | None = Field(
         None,
         pattern=r"^(local|cloud|peer:[A-Za-z0-9_-]{1,64})$",
@@ -111,6 +149,14 @@ class RunSection(BaseModel):
     startup_timeout_s: float = Field(60.0, gt=0)
     timeout_s: float = Field(1800.0, gt=0)
     quiet: bool = False
+    edge_frames: list[int] | None = Field(
+        None,
+        description="frames per edge (one entry per edge, 0 = an idle edge that only serves peers); "
+        "None splits the sequence evenly",
+    )
+    edge_overrides: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="per-edge EdgeSection fields, e.g. {'edge1': {'cpu_share': 0.25}}"
+    )
 
 
 class Settings(BaseSettings):

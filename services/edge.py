@@ -2,14 +2,26 @@
 
 Fragments are published with congestion control BLOCK (never dropped by Zenoh), kept in an
 outbox until the cloud acknowledges them, and re-sent when no ack arrives within
-``ack_timeout_s``. The edge follows the scheduler's decision for its key and reports telemetry
-every ``telemetry_interval_s``.
+``ack_timeout_s``. The edge follows the scheduler's decision for its key (``local``, ``cloud``
+or ``peer:<edge>``) and reports telemetry every ``telemetry_interval_s``.
+
+As a peer, an edge also fuses frames that other edges offload to it (``services.offload_worker``,
+the cloud's code) and publishes the fragments under its own relay key for the origin's stream.
+
+Emulated conditions (benchmarks and tests): ``link_rate_limit_bps`` / ``link_rate_schedule`` put
+every payload through a token bucket (:class:`LinkShaper`), so the measured link rate is the
+emulated one; ``cpu_share`` stretches every stretch of compute by a sleep of
+``busy·(1 − share)/share`` (a duty-cycle throttle: the process computes at full speed for a
+``share`` of the wall time), and ``cpu_affinity`` pins the process with ``os.sched_setaffinity``.
 """
 
 from __future__ import annotations
 
+import os
+import queue
 import threading
 import time
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import cv2
@@ -19,11 +31,160 @@ import zenoh
 from edge_node.offload import encode_frame
 from edge_node.pipeline import EdgePipeline
 from edge_node.sources import open_source
-from proto import Ack, Decision, Fragment, OffloadDone, OffloadEnd, ProtoError, Telemetry, decode, encode
+from proto import (
+    Ack,
+    Decision,
+    Fragment,
+    FramePacket,
+    OffloadDone,
+    OffloadEnd,
+    ProtoError,
+    Telemetry,
+    decode,
+    encode,
+)
 from scheduler.profiles import load_profile
 from services.config import Settings
+from services.offload_worker import OffloadWorkers
 from services.outbox import Outbox
 from services.runtime import BLOCK, Node, cpu_load
+
+# Size of the local-network probe an edge sends once at start (large enough to be timed).
+PROBE_BYTES = 32 * 1024
+# How often an offload session's end is re-sent while the target has not answered.
+END_RESEND_S = 3.0
+
+
+class LinkError(ValueError):
+    """A link emulation setting was invalid."""
+
+
+class TokenBucket:
+    """A rate limit in bits per second on a stream of payloads, like a link's serialiser.
+
+    ``reserve(n)`` takes ``n`` bytes of tokens at once, going into debt when there are fewer:
+    the caller must then wait ``debt·8/rate`` seconds, and later callers queue behind that debt,
+    so back-to-back payloads leave at the configured rate on average. ``burst_bytes`` is the
+    most credit an idle link accumulates (one MTU by default: no burst beyond one packet).
+    """
+
+    def __init__(
+        self,
+        rate_bps: float,
+        burst_bytes: int = 1500,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not rate_bps > 0:
+            raise LinkError(f"rate_bps must be > 0, got {rate_bps!r}")
+        if burst_bytes < 1:
+            raise LinkError(f"burst_bytes must be >= 1, got {burst_bytes!r}")
+        self.rate_bps = float(rate_bps)
+        self.burst_bytes = float(burst_bytes)
+        self._clock = clock
+        self._tokens = float(burst_bytes)
+        self._t = clock()
+        self._lock = threading.Lock()
+
+    def _refill(self, now: float) -> None:
+        self._tokens = min(self.burst_bytes, self._tokens + (now - self._t) * self.rate_bps / 8.0)
+        self._t = now
+
+    def set_rate(self, rate_bps: float) -> None:
+        """Change the rate from now on (tokens accrued so far are kept)."""
+        if not rate_bps > 0:
+            raise LinkError(f"rate_bps must be > 0, got {rate_bps!r}")
+        with self._lock:
+            self._refill(self._clock())
+            self.rate_bps = float(rate_bps)
+
+    def reserve(self, n_bytes: int) -> float:
+        """Take ``n_bytes`` of tokens; return how long the caller must wait before sending."""
+        if n_bytes < 0:
+            raise LinkError(f"n_bytes must be >= 0, got {n_bytes!r}")
+        with self._lock:
+            self._refill(self._clock())
+            self._tokens -= n_bytes
+            return max(0.0, -self._tokens * 8.0 / self.rate_bps)
+
+    def take(self, n_bytes: int, sleep: Callable[[float], None] = time.sleep) -> float:
+        """Reserve ``n_bytes`` and sleep until they may go; returns the seconds waited."""
+        wait_s = self.reserve(n_bytes)
+        if wait_s > 0:
+            sleep(wait_s)
+        return wait_s
+
+
+class LinkShaper:
+    """The emulated uplink of one edge: a token bucket whose rate follows a schedule.
+
+    ``schedule`` is ``[(t_s, bps), ...]`` with ``t_s`` measured from :meth:`start`; before the
+    first entry the rate is ``rate_bps``. E.g. ``LinkShaper(100e6, [(12.0, 2e6)])``: 100 Mbit/s
+    falling to 2 Mbit/s 12 s into the run.
+    """
+
+    def __init__(
+        self,
+        rate_bps: float,
+        schedule: Sequence[tuple[float, float]] = (),
+        burst_bytes: int = 1500,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        for t_s, bps in schedule:
+            if t_s < 0 or not bps > 0:
+                raise LinkError(f"schedule entry ({t_s}, {bps}) needs t_s >= 0 and bps > 0")
+        self.schedule = sorted((float(t), float(b)) for t, b in schedule)
+        self.bucket = TokenBucket(rate_bps, burst_bytes, clock)
+        self._clock = clock
+        self._base_bps = float(rate_bps)
+        self._t0 = clock()
+
+    def start(self) -> None:
+        """Start the schedule's clock now (the edge's first frame)."""
+        self._t0 = self._clock()
+        self.bucket.set_rate(self.rate_at(0.0))
+
+    def rate_at(self, t_s: float) -> float:
+        """The scheduled rate ``t_s`` seconds after :meth:`start`."""
+        rate = self._base_bps
+        for t, bps in self.schedule:
+            if t_s >= t:
+                rate = bps
+        return rate
+
+    def take(self, n_bytes: int) -> float:
+        """Wait until ``n_bytes`` may leave at the rate scheduled now; returns seconds waited."""
+        rate = self.rate_at(self._clock() - self._t0)
+        if rate != self.bucket.rate_bps:
+            self.bucket.set_rate(rate)
+        return self.bucket.take(n_bytes)
+
+
+class CpuThrottle:
+    """A duty-cycle CPU limit: after ``busy_s`` of compute, stall ``busy_s·(1 − share)/share``.
+
+    The edge then computes for a ``share`` of the wall time, as a device ``1/share`` times
+    slower would; the stall counts as execution time (a slow device is busy that long).
+    """
+
+    def __init__(self, share: float) -> None:
+        if not 0 < share <= 1:
+            raise LinkError(f"cpu_share must be in (0, 1], got {share!r}")
+        self.share = float(share)
+        self.stalled_s = 0.0
+
+    def after(self, busy_s: float) -> float:
+        """Stall for the busy time's complement; returns the stall in seconds."""
+        if self.share >= 1 or busy_s <= 0:
+            return 0.0
+        stall = busy_s * (1.0 - self.share) / self.share
+        time.sleep(stall)
+        self.stalled_s += stall
+        return stall
+
+
+def parse_peer(placement: str) -> str | None:
+    """The peer id of a ``peer:<id>`` placement, else ``None``."""
+    return placement[len("peer:") :] if placement.startswith("peer:") else None
 
 
 class EdgeNode(Node):
@@ -32,6 +193,8 @@ class EdgeNode(Node):
     def __init__(self, settings: Settings) -> None:
         es = settings.edge
         super().__init__(settings, es.id, es.profile)
+        if es.cpu_affinity:
+            os.sched_setaffinity(0, set(es.cpu_affinity))
         self.source = open_source(es.dataset, start=es.start, stop=es.stop, stride=es.stride)
         self.pipeline = EdgePipeline(es.id, self.source.intrinsics, es.params)
         self.device = load_profile(es.profile)
@@ -44,19 +207,34 @@ class EdgeNode(Node):
         self.resends = 0
         self.ack_rtt_ms: list[float] = []
         self.link_rate_bps: float | None = None
+        self._rate_samples: list[float] = []
+        rate = es.link_rate_limit_bps or (es.link_rate_schedule[0][1] if es.link_rate_schedule else None)
+        self.shaper = (
+            LinkShaper(rate, es.link_rate_schedule, es.link_burst_bytes) if rate is not None else None
+        )
+        self.lan_shaper = (
+            LinkShaper(es.lan_rate_limit_bps, (), es.link_burst_bytes) if es.lan_rate_limit_bps else None
+        )
+        self.lan_rate_bps: float | None = None
+        self._lan_samples: list[float] = []
+        self.throttle = CpuThrottle(es.cpu_share)
         self.placement = "local"
         self.decision_seq = -1
         self.decisions_received = 0
         self.last_decision_unix_s: float | None = None
         self.fallbacks = 0
-        self.frames_total = len(self.source)
+        self.frames_total = 0 if es.serve_only else len(self.source)
         self.frames_done = 0
+        self.frames_seen = 0
+        self.frames_dropped = 0
         self.raw_rgbd_bytes = 0
         self.t_run_start = time.time()
         self.t_run_end: float | None = None
+        self._pace_offset_s = 0.0
         self.offload_frame_bytes: float | None = None
         self.offload_encode_ms: float | None = None
-        # Where the work runs now ("local" or "cloud"); the scheduler's wish is ``placement``.
+        # Where the work runs now ("local", "cloud" or "peer:<id>"); the scheduler's wish is
+        # ``placement``.
         self.mode = "local"
         self.offload_session = 0
         self._offload_seq = 0
@@ -65,10 +243,50 @@ class EdgeNode(Node):
         self._done = threading.Event()
         self._done_msg: OffloadDone | None = None
         self.frames_offloaded = 0
+        self.frames_to_peer = 0
         self.fragments_remote = 0
-        self.offload_ms: list[float] = []
+        self.local_ms: list[float] = []  # per local frame, throttle stall included
+        self.offload_ms: list[float] = []  # per offloaded frame: encoding (compute) only
+        self.frame_latency_ms: list[float] = []  # per frame: local work, or encode + uplink
         self.switches = 0
         self.offload_errors = 0
+        # As a peer: frames other edges offload here, fused with the cloud's worker code.
+        self.peer_inbox: queue.Queue[FramePacket | OffloadEnd] = queue.Queue(maxsize=256)
+        self.peer_workers = OffloadWorkers(es.params, self._relay, self.log)
+        self.peer_ms: list[float] = []  # per served message, throttle stall included
+        self.relay_outboxes: dict[str, Outbox] = {}
+        self.relayed_fragments = 0
+        self.relay_bytes = 0
+
+    # -- transport ---------------------------------------------------------------------------
+    def _put(self, key: str, payload: bytes, *, lan: bool = False) -> float:
+        """Put one payload through the (emulated) link; returns the seconds it took.
+
+        ``lan``: a frame for a peer edge, over the local network's shaper when one is set (and
+        measured as the local network's rate), else over the uplink's.
+        """
+        assert self.session is not None
+        # Without a separate local-network emulation, frames for a peer share the uplink.
+        lan = lan and self.lan_shaper is not None
+        shaper = self.lan_shaper if lan else self.shaper
+        t0 = time.perf_counter()
+        if shaper is not None:
+            shaper.take(len(payload))
+        self.session.put(key, payload, congestion_control=BLOCK)
+        dt = time.perf_counter() - t0
+        self.bytes_sent += len(payload)
+        if dt > 0 and len(payload) >= 8 * 1024:
+            # BLOCK returns once the bytes are handed to the link (after the token bucket's wait):
+            # a measured rate from a real transfer, the median of the last few.
+            rate = 8 * len(payload) / dt
+            with self._lock:
+                if lan:
+                    self._lan_samples = [*self._lan_samples[-4:], rate]
+                    self.lan_rate_bps = float(np.median(self._lan_samples))
+                else:
+                    self._rate_samples = [*self._rate_samples[-4:], rate]
+                    self.link_rate_bps = float(np.median(self._rate_samples))
+        return dt
 
     # -- messages in -------------------------------------------------------------------------
     def _on_ack(self, sample: zenoh.Sample) -> None:
@@ -77,12 +295,20 @@ class EdgeNode(Node):
         except ProtoError as e:
             self.log.warning("refused ack on %s: %s", sample.key_expr, e)
             return
-        if ack.edge_id != self.node_id:
-            return
         if isinstance(ack, OffloadDone):
-            if ack.session == self.offload_session:
+            # The first answer for this session counts (a re-sent end can draw a second one).
+            if (
+                ack.edge_id == self.node_id
+                and ack.session == self.offload_session
+                and not self._done.is_set()
+            ):
                 self._done_msg = ack
                 self._done.set()
+            return
+        if ack.edge_id != self.node_id:
+            relay = self.relay_outboxes.get(ack.edge_id)
+            if relay is not None:  # a fragment we fused and relayed for that edge
+                relay.ack(ack.seq)
             return
         if ack.status == "rejected":
             self.log.error("cloud rejected fragment %d: %s", ack.seq, ack.reason)
@@ -107,31 +333,106 @@ class EdgeNode(Node):
             self.log.info("scheduler decision: %s (%s)", d.placement, d.reason)
         self.placement = d.placement
 
+    def _on_peer_frames(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            msg = decode(sample.payload.to_bytes(), (FramePacket, OffloadEnd), limits=self.limits)
+        except ProtoError as e:
+            self.log.warning("refused peer frame on %s: %s", key, e)
+            return
+        origin = msg.meta.edge_id if isinstance(msg, FramePacket) else msg.edge_id
+        if key != self.keys.peer_frames(origin, self.node_id) or origin == self.node_id:
+            self.log.warning("refused peer frame on %s: it says it is from %s", key, origin)
+            return
+        self.peer_inbox.put(msg)  # blocks when full: back-pressure to the origin
+
+    # -- serving as a peer -------------------------------------------------------------------
+    def _relay(self, frag: Fragment) -> None:
+        """A fragment fused here for another edge: to the cloud under our relay key, kept until acked."""
+        payload = encode(frag, limits=self.limits)
+        key = self.keys.relay_fragment(self.node_id, frag.edge_id, frag.seq)
+        box = self.relay_outboxes.get(frag.edge_id)
+        if box is None:
+            es = self.settings.edge
+            box = self.relay_outboxes[frag.edge_id] = Outbox(
+                es.outbox_memory_bytes, es.spill_dir / f"{self.node_id}-relay-{frag.edge_id}"
+            )
+        box.add(frag.seq, key, payload, time.time())
+        self._restart_ack_timer(box, frag.seq, self._put(key, payload))
+        self.relayed_fragments += 1
+        self.relay_bytes += len(payload)
+
+    def _serve_peers(self, until_s: float | None = None, wait_s: float = 0.0) -> bool:
+        """Fuse frames other edges offloaded here.
+
+        With ``until_s`` (a ``time.time()``), serve until then; otherwise wait up to ``wait_s``
+        for a first message and then drain what is queued. True if anything was served.
+        """
+        served = False
+        while True:
+            if until_s is not None:
+                timeout = until_s - time.time()
+                if timeout <= 0:
+                    return served
+            else:
+                timeout = 0.0 if served else wait_s
+            try:
+                msg = self.peer_inbox.get(timeout=timeout) if timeout > 0 else self.peer_inbox.get_nowait()
+            except queue.Empty:
+                return served
+            served = True
+            done = self.peer_workers.handle(msg)
+            busy_s = self.peer_workers.last_busy_s  # compute only: relaying is radio time
+            stall_s = self.throttle.after(busy_s)
+            self.peer_ms.append((busy_s + stall_s) * 1e3)
+            if done is not None:
+                assert self.session is not None
+                self.session.put(
+                    self.keys.peer_done(self.node_id, done.edge_id), encode(done), congestion_control=BLOCK
+                )
+
     # -- messages out ------------------------------------------------------------------------
     def _send(self, frag: Fragment) -> None:
-        assert self.session is not None
         payload = encode(frag, limits=self.limits)
         key = self.keys.fragment(self.node_id, frag.seq)
         self.outbox.add(frag.seq, key, payload, time.time())
-        t0 = time.perf_counter()
-        self.session.put(key, payload, congestion_control=BLOCK)
-        dt = time.perf_counter() - t0
-        if dt > 0 and len(payload) > 64 * 1024:
-            # BLOCK makes put return when the bytes are handed to the link: a lower bound on rate.
-            self.link_rate_bps = 8 * len(payload) / dt
-        self.bytes_sent += len(payload)
+        self._restart_ack_timer(self.outbox, frag.seq, self._put(key, payload))
         self.fragment_bytes += len(payload)
         self.log.debug("fragment %d: %d blocks, %d bytes", frag.seq, len(frag.block_keys), len(payload))
+
+    def _restart_ack_timer(self, box: Outbox, seq: int, put_s: float) -> None:
+        """A put that took a while (a slow link) starts its ack timeout when it ends, so that a
+        fragment still on the wire is not re-sent behind itself."""
+        if put_s > 0.25 * self.settings.edge.ack_timeout_s:
+            box.mark_sent(seq, time.time())
 
     def _wanted_mode(self) -> str:
         if not self.settings.edge.follow_scheduler:
             return "local"
-        # Offloading to a peer edge is not built yet: a peer decision runs locally.
-        return "cloud" if self.placement == "cloud" else "local"
+        p = self.placement
+        if p == "cloud":
+            return "cloud"
+        peer = parse_peer(p)
+        if peer is not None and peer != self.node_id:
+            return p
+        return "local"
 
-    def _start_offload(self) -> None:
-        """local -> cloud: close the open fragment, hand the cloud our last frame and pose."""
-        assert self.session is not None
+    def _frames_key(self) -> str:
+        peer = parse_peer(self.mode)
+        return self.keys.frames(self.node_id) if peer is None else self.keys.peer_frames(self.node_id, peer)
+
+    def _switch(self, want: str) -> None:
+        """Change where the work runs, through local (a remote session is closed first)."""
+        t0 = time.time()
+        if self.mode != "local":
+            self._end_offload(end_of_stream=False)
+        if want != "local":
+            self._start_offload(want)
+        # The handover wait is not the camera's fault: pacing resumes from here, nothing dropped.
+        self._pace_offset_s += time.time() - t0
+
+    def _start_offload(self, target: str) -> None:
+        """local -> cloud or peer: close the open fragment, hand the target our last frame and pose."""
         frag = self.pipeline.flush()
         if frag is not None:
             self._send(frag)
@@ -139,6 +440,7 @@ class EdgeNode(Node):
         self._offload_seq = 0
         self._done.clear()
         self._done_msg = None
+        self.mode = target
         start = self.pipeline.next_seq
         if self._last_frame is not None:
             ref = encode_frame(
@@ -153,15 +455,13 @@ class EdgeNode(Node):
             self._pending_seq_start = None
         else:
             self._pending_seq_start = start
-        self.mode = "cloud"
         self.switches += 1
         self.log.info(
-            "offloading frames to the cloud (session %d, fragments from %d)", self.offload_session, start
+            "offloading frames to %s (session %d, fragments from %d)", target, self.offload_session, start
         )
 
     def _end_offload(self, end_of_stream: bool) -> None:
-        """cloud -> local (or the end of the stream): wait until the cloud says where we resume."""
-        assert self.session is not None
+        """cloud/peer -> local (or the end of the stream): wait until the target says where we resume."""
         end = OffloadEnd(
             edge_id=self.node_id,
             session=self.offload_session,
@@ -169,29 +469,39 @@ class EdgeNode(Node):
             end_of_stream=end_of_stream,
             frames_total=self.frames_done if end_of_stream else None,
         )
-        self._put_frame(encode(end, limits=self.limits))
+        payload = encode(end, limits=self.limits)
+        self._put_frame(payload)
         timeout = self.settings.edge.offload_done_timeout_s
-        if not self._done.wait(timeout) or self._done_msg is None:
+        deadline = time.time() + timeout
+        # Re-sent every few seconds: an end lost on the way (a target restarting, a router blip)
+        # must not leave the stream hanging; a target that already closed the session answers a
+        # duplicate as an unknown session, which is ignored here (it is not this session's).
+        while not self._done.wait(min(END_RESEND_S, max(0.0, deadline - time.time()))):
+            if time.time() >= deadline or self.stop.is_set():
+                break
+            self._put_frame(payload)
+        if not self._done.is_set() or self._done_msg is None:
             self.offload_errors += 1
             self.log.error(
-                "the cloud did not close offload session %d within %.0f s", self.offload_session, timeout
+                "%s did not close offload session %d within %.0f s", self.mode, self.offload_session, timeout
             )
             next_seq, T = self.pipeline.next_seq, self.pipeline.T_edge_cam_last
         else:
             done = self._done_msg
-            next_seq = done.next_fragment_seq
+            # Never behind our own count: a target that lost the session must not reuse numbers.
+            next_seq = max(done.next_fragment_seq, self.pipeline.next_seq)
             T = done.T_edge_cam_last if done.T_edge_cam_last is not None else self.pipeline.T_edge_cam_last
             self.fragments_remote += next_seq - self.pipeline.next_seq
         if not end_of_stream and self._last_frame is not None:
             self.pipeline.resume(self._last_frame.color, self._last_frame.depth_m, T, next_seq)
+        else:
+            self.pipeline.next_seq = next_seq
+        self.log.info("%s closed session %d (fragments from %d)", self.mode, self.offload_session, next_seq)
         self.mode = "local"
         self.switches += 1
-        self.log.info("back to local fusion (fragments from %d)", next_seq)
 
-    def _put_frame(self, payload: bytes) -> None:
-        assert self.session is not None
-        self.session.put(self.keys.frames(self.node_id), payload, congestion_control=BLOCK)
-        self.bytes_sent += len(payload)
+    def _put_frame(self, payload: bytes) -> float:
+        return self._put(self._frames_key(), payload, lan=self.mode != "cloud")
 
     def _offload(self, frame: Any) -> None:
         t0 = time.perf_counter()
@@ -202,11 +512,28 @@ class EdgeNode(Node):
             session=self.offload_session,
             fragment_seq_start=self._pending_seq_start,
         )
+        payload = encode(pkt, limits=self.limits)
+        self.throttle.after(time.perf_counter() - t0)
+        t_encode_ms = (time.perf_counter() - t0) * 1e3
         self._pending_seq_start = None
-        self._put_frame(encode(pkt, limits=self.limits))
+        t_tx_ms = self._put_frame(payload) * 1e3
         self._offload_seq += 1
         self.frames_offloaded += 1
-        self.offload_ms.append((time.perf_counter() - t0) * 1e3)
+        if self.mode != "cloud":
+            self.frames_to_peer += 1
+        self.offload_ms.append(t_encode_ms)
+        self.offload_encode_ms = t_encode_ms
+        self.frame_latency_ms.append(t_encode_ms + t_tx_ms)
+
+    def _local(self, frame: Any) -> None:
+        t0 = time.perf_counter()
+        frags = self.pipeline.process(frame)
+        self.throttle.after(time.perf_counter() - t0)
+        dt_ms = (time.perf_counter() - t0) * 1e3
+        self.local_ms.append(dt_ms)
+        for frag in frags:
+            self._send(frag)
+        self.frame_latency_ms.append((time.perf_counter() - t0) * 1e3)
 
     def _measure_offload_size(self, frame: Any) -> None:
         """What offloading this frame would cost on the wire (JPEG colour + 16-bit PNG depth)."""
@@ -218,18 +545,21 @@ class EdgeNode(Node):
         ok2, png = cv2.imencode(".png", depth_mm)
         if ok1 and ok2:
             self.offload_frame_bytes = float(len(jpg) + len(png))
-            self.offload_encode_ms = (time.perf_counter() - t0) * 1e3
+            if self.offload_encode_ms is None:
+                # The encoding cost as this (possibly throttled) device would see it.
+                self.offload_encode_ms = (time.perf_counter() - t0) * 1e3 / self.throttle.share
 
     def _resend_due(self) -> None:
-        assert self.session is not None
-        for seq, key in self.outbox.due(time.time(), self.settings.edge.ack_timeout_s):
-            payload = self.outbox.payload(seq)
-            if payload is None:
-                continue
-            self.outbox.mark_sent(seq, time.time())
-            self.resends += 1
-            self.session.put(key, payload, congestion_control=BLOCK)
-            self.bytes_sent += len(payload)
+        now = time.time()
+        timeout = self.settings.edge.ack_timeout_s
+        for box in [self.outbox, *list(self.relay_outboxes.values())]:
+            for seq, key in box.due(now, timeout):
+                payload = box.payload(seq)
+                if payload is None:
+                    continue
+                box.mark_sent(seq, time.time())
+                self.resends += 1
+                self._restart_ack_timer(box, seq, self._put(key, payload))
 
     def _check_scheduler(self) -> None:
         """No decision for ``decision_timeout_s``: the scheduler is gone, fuse locally."""
@@ -240,71 +570,118 @@ class EdgeNode(Node):
             self.placement = "local"
             self.fallbacks += 1
 
+    def _frames_behind(self) -> int:
+        if not self.settings.edge.realtime or self.t_run_end is not None:
+            return 0
+        due = (time.time() - self.t_run_start - self._pace_offset_s) * self.source.fps_hz
+        return max(0, min(self.frames_total, int(due)) - self.frames_seen)
+
     def _telemetry(self) -> None:
         self._check_scheduler()
-        st = self.pipeline.stats
-        recent = st.frame_ms[-30:]
+        recent = self.local_ms[-30:]
+        served = self.peer_workers.frame_ms[-30:]
+        exec_ms: dict[str, float] = {}
+        if recent:
+            exec_ms["frame"] = float(np.mean(recent))
+        elif served:  # an idle peer: how long the frames it fused for others took
+            exec_ms["frame"] = float(np.mean(served)) / self.throttle.share
+        if self.offload_ms:
+            exec_ms["offload_frame"] = float(np.mean(self.offload_ms[-30:]))
+        if self.offload_encode_ms is not None:
+            exec_ms["encode"] = self.offload_encode_ms
+        n_local = len(self.local_ms)
         tel = Telemetry(
             node_id=self.node_id,
             role="edge",
             profile=self.profile,
             unix_s=time.time(),
             cpu_load=min(64.0, cpu_load()),
-            queue_depth=len(self.outbox),
-            frames_behind=max(0, self.frames_total - self.frames_done) if self.settings.edge.realtime else 0,
-            exec_ms={"frame": float(np.mean(recent)) if recent else 0.0}
-            | ({"offload_frame": float(np.mean(self.offload_ms[-30:]))} if self.offload_ms else {}),
+            queue_depth=len(self.outbox) + self.peer_inbox.qsize(),
+            frames_behind=self._frames_behind(),
+            exec_ms=exec_ms,
             link_rate_bps=self.link_rate_bps,
             rtt_ms=float(np.median(self.ack_rtt_ms[-10:])) if self.ack_rtt_ms else None,
-            battery_pct=None,
+            battery_pct=self.settings.edge.battery_pct,
             bytes_sent=self.bytes_sent,
             frames_done=self.frames_done,
             placement=self.mode,
             fps_target=self.source.fps_hz,
             offload_frame_bytes=self.offload_frame_bytes,
+            fragment_bytes_per_frame=self.fragment_bytes / n_local
+            if n_local >= 10 and self.fragment_bytes
+            else None,
+            frames_left=max(0, self.frames_total - self.frames_seen),
+            lan_rate_bps=self.lan_rate_bps,
         )
         self.publish_telemetry(tel)
 
     # -- main --------------------------------------------------------------------------------
+    def _pace(self, period_s: float) -> bool:
+        """Wait for the next frame's capture time (serving peers meanwhile); False: drop it."""
+        if not period_s:
+            self._serve_peers()
+            return True
+        t_due = self.t_run_start + self._pace_offset_s + self.frames_seen * period_s
+        now = time.time()
+        if now < t_due:
+            self._serve_peers(until_s=t_due)
+            if time.time() < t_due:
+                time.sleep(t_due - time.time())
+            return True
+        self._serve_peers()  # never starve an origin that offloaded to us
+        drop_s = self.settings.edge.drop_behind_s
+        return drop_s is None or time.time() - t_due <= drop_s
+
     def main_loop(self) -> None:
         assert self.session is not None
         s = self.session
         subs = [
-            s.declare_subscriber(self.keys.ack(self.node_id), self._on_ack),
+            s.declare_subscriber(self.keys.acks_all(), self._on_ack),
+            s.declare_subscriber(self.keys.peer_done_for(self.node_id), self._on_ack),
             s.declare_subscriber(self.keys.decision(self.node_id), self._on_decision),
+            s.declare_subscriber(self.keys.peer_frames_for(self.node_id), self._on_peer_frames),
         ]
         self.every(self.settings.telemetry_interval_s, self._telemetry)
         self.every(min(0.5, self.settings.edge.ack_timeout_s / 2), self._resend_due)
         self.t_run_start = time.time()
+        for shaper in (self.shaper, self.lan_shaper):
+            if shaper is not None:
+                shaper.start()
+        if not self.settings.edge.serve_only:
+            # One probe over the local network, so that a peer's link is measured before use.
+            self._put(self.keys.peer_probe(self.node_id), bytes(PROBE_BYTES), lan=True)
         period = 1.0 / self.source.fps_hz if self.settings.edge.realtime else 0.0
-        for frame in self.source:
+        for frame in [] if self.settings.edge.serve_only else self.source:
             if self.stop.is_set():
                 break
-            t_due = self.t_run_start + self.frames_done * period
-            if period and time.time() < t_due:
-                time.sleep(t_due - time.time())
+            keep = self._pace(period)
+            self.frames_seen += 1
+            if not keep:
+                self.frames_dropped += 1
+                continue
             self.raw_rgbd_bytes += frame.color.nbytes + frame.depth_m.size * 2  # 16-bit depth
             if self.frames_done % 30 == 0:
                 self._measure_offload_size(frame)
+            if self.frames_done in (3, 10):
+                self._telemetry()  # a first measurement for the scheduler, before the periodic one
             want = self._wanted_mode()
             if want != self.mode:
-                self._start_offload() if want == "cloud" else self._end_offload(end_of_stream=False)
-            if self.mode == "cloud":
+                self._switch(want)
+            if self.mode != "local":
                 self._offload(frame)
             else:
-                for frag in self.pipeline.process(frame):
-                    self._send(frag)
+                self._local(frame)
             self._last_frame = frame
             self.frames_done += 1
-        stopped_early = self.stop.is_set() and self.frames_done < self.frames_total
+        stopped_early = self.stop.is_set() and self.frames_seen < self.frames_total
         if stopped_early:
             # A short stream must not be closed as if complete: it is replayed when we restart.
             self.log.warning(
                 "stopped at frame %d of %d: stream left open", self.frames_done, self.frames_total
             )
-        elif self.mode == "cloud":
-            self._end_offload(end_of_stream=True)  # the cloud closes the stream's last fragment
-        else:
+        elif self.mode != "local":
+            self._end_offload(end_of_stream=True)  # the target closes the stream's last fragment
+        elif self.frames_done:
             last = self.pipeline.finish(frames_total=self.frames_done)
             if last is not None:
                 self._send(last)
@@ -314,7 +691,7 @@ class EdgeNode(Node):
         while not self.stop.is_set() and time.time() < deadline:
             if not len(self.outbox):
                 break
-            self.stop.wait(0.1)
+            self._serve_peers(wait_s=0.1)
         missing = self.outbox.seqs()
         if missing:
             self.log.error("fragments never acknowledged: %s", missing)
@@ -322,33 +699,42 @@ class EdgeNode(Node):
         else:
             self.state = "done"
             self.log.info(
-                "done: %d frames, %d fragments, %d bytes sent",
+                "done: %d frames (%d dropped), %d fragments, %d bytes sent",
                 self.frames_done,
+                self.frames_dropped,
                 self.pipeline.stats.fragments,
                 self.bytes_sent,
             )
         self._telemetry()
-        self.stop.wait()
+        while not self.stop.is_set():  # still a peer for edges that offload here
+            self._serve_peers(wait_s=0.1)
         for sub in subs:
             sub.undeclare()
 
     def stats(self) -> dict[str, Any]:
         st = self.pipeline.stats
-        all_ms = st.frame_ms + self.offload_ms
         end = self.t_run_end or time.time()
         wall_s = max(1e-9, end - self.t_run_start)
-        t_exec_s = sum(all_ms) / 1e3
+        t_exec_s = (sum(self.local_ms) + sum(self.offload_ms) + sum(self.peer_ms)) / 1e3
         t_idle_s = max(0.0, wall_s - t_exec_s)
         d = self.device
         energy_j = d.p_idle_w * t_idle_s + d.p_active_w * t_exec_s + d.radio_j_per_byte * self.bytes_sent
-        ms = np.asarray(all_ms) if all_ms else np.zeros(1)
+        lat = self.frame_latency_ms
+        ms = np.asarray(lat) if lat else np.zeros(1)
         unacked = len(self.outbox)
         with self._lock:
             acked = len(self.acked)
         return {
             "frames_total": self.frames_total,
             "frames_done": self.frames_done,
+            "frames_dropped": self.frames_dropped,
             "frames_integrated": st.frames_integrated,
+            "frames_skipped": st.frames_skipped,
+            # The edge cache (delta updates): H = hits / accesses over the blocks of closed fragments.
+            "cache_accesses": st.cache_accesses,
+            "cache_hits": st.cache_hits,
+            "cache_hit_ratio": st.cache_hits / st.cache_accesses if st.cache_accesses else None,
+            "cache_bytes_saved_raw": st.cache_bytes_saved_raw,
             "frames_lost": st.frames_lost,
             "frames_recovered": st.frames_recovered,
             "keyframes": st.keyframes,
@@ -356,6 +742,7 @@ class EdgeNode(Node):
             "fragments_local": st.fragments,
             "fragments_remote": self.fragments_remote,
             "frames_offloaded": self.frames_offloaded,
+            "frames_to_peer": self.frames_to_peer,
             "mode": self.mode,
             "placement_switches": self.switches,
             "offload_errors": self.offload_errors,
@@ -375,11 +762,20 @@ class EdgeNode(Node):
             "raw_rgbd_bytes": self.raw_rgbd_bytes,
             "offload_frame_bytes": self.offload_frame_bytes,
             "link_rate_bps": self.link_rate_bps,
+            "link_rate_limit_bps": self.shaper.bucket.rate_bps if self.shaper is not None else None,
+            "lan_rate_bps": self.lan_rate_bps,
+            "cpu_share": self.throttle.share,
+            "cpu_stalled_s": self.throttle.stalled_s,
             "ack_rtt_ms_p50": float(np.median(self.ack_rtt_ms)) if self.ack_rtt_ms else None,
             "placement": self.placement,
             "decisions_received": self.decisions_received,
             "scheduler_fallbacks": self.fallbacks,
             "profile": self.profile,
+            "peer_frames_served": self.peer_workers.frames_received,
+            "peer_sessions_open": len(self.peer_workers.sessions),
+            "relayed_fragments": self.relayed_fragments,
+            "relay_bytes": self.relay_bytes,
+            "relay_unacked": sum(len(b) for b in self.relay_outboxes.values()),
             "energy_j": energy_j,
             "energy_source": "modelled",
             "energy_model": {

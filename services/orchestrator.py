@@ -54,6 +54,32 @@ def split_frames(n_frames: int, n_edges: int) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
 
 
+def edge_parts(n_frames: int, n_edges: int, edge_frames: list[int] | None) -> list[tuple[int, int]]:
+    """Each edge's ``[start, stop)`` of the sequence: even parts, or ``edge_frames`` counts in order
+    (0: an idle edge, ``(start, start)``, that only serves peers)."""
+    if edge_frames is None:
+        return split_frames(n_frames, n_edges)
+    if len(edge_frames) != n_edges or any(n < 0 for n in edge_frames):
+        raise ValueError(f"run.edge_frames must give {n_edges} counts >= 0, got {edge_frames}")
+    if sum(edge_frames) > n_frames or not any(edge_frames):
+        raise ValueError(f"run.edge_frames {edge_frames} must sum to 1..{n_frames} frames")
+    bounds = np.cumsum([0, *edge_frames])
+    return [(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
+
+
+def edge_settings(base: Settings, edge_id: str, dataset: str, start: int, stop: int) -> Settings:
+    """One edge's settings: its part of the sequence and its ``run.edge_overrides`` entry."""
+    es = base.model_copy(deep=True)
+    extra = dict(base.run.edge_overrides.get(edge_id, {}))
+    edge = es.edge.model_dump() | extra | {"id": edge_id, "dataset": dataset}
+    if stop > start:
+        edge |= {"start": start, "stop": stop}
+    else:
+        edge |= {"start": 0, "stop": 1, "serve_only": True}  # the source only gives intrinsics
+    es.edge = type(es.edge).model_validate(edge)
+    return es
+
+
 @dataclass
 class _Proc:
     node_id: str
@@ -171,7 +197,7 @@ def run_local(
     out_dir.mkdir(parents=True, exist_ok=True)
     source = open_source(dataset)
     n_frames = len(source)
-    parts = split_frames(n_frames, n_edges)
+    parts = edge_parts(n_frames, n_edges, settings.run.edge_frames)
     port = settings.run.port or free_port()
     endpoint = f"{'tls' if settings.run.tls else 'tcp'}/127.0.0.1:{port}"
     work = out_dir / "run"
@@ -226,10 +252,7 @@ def run_local(
                 raise RunError("cloud and scheduler did not come up in time (see run/logs)")
             time.sleep(0.2)
         for eid, (a, b) in zip(edge_ids, parts, strict=True):
-            es = base.model_copy(deep=True)
-            es.edge.id = eid
-            es.edge.dataset = str(dataset)
-            es.edge.start, es.edge.stop = a, b
+            es = edge_settings(base, eid, str(dataset), a, b)
             cluster.start("edge", eid, es)
 
         statuses = _watch(session, keys, cluster, edge_ids, base, parts, console)
@@ -349,6 +372,10 @@ def build_report(
                 "energy_source",
                 "frames_done",
                 "frames_integrated",
+                "frames_skipped",
+                "cache_hits",
+                "cache_accesses",
+                "cache_hit_ratio",
                 "frames_lost",
                 "frames_recovered",
                 "keyframes",
@@ -362,6 +389,15 @@ def build_report(
                 "profile",
                 "stage_ms_total",
                 "energy_model",
+                "seconds",
+                "frames_dropped",
+                "frames_to_peer",
+                "peer_frames_served",
+                "relayed_fragments",
+                "link_rate_bps",
+                "link_rate_limit_bps",
+                "cpu_share",
+                "offload_errors",
             )
         }
     cs = statuses[settings.cloud.id].stats
@@ -384,6 +420,10 @@ def build_report(
             "frames_offloaded_received",
             "offload_frame_ms_p50",
             "refine_history",
+            "busy_s",
+            "offload_busy_s",
+            "energy_j",
+            "profile",
         )
     }
     cloud["edges"] = {

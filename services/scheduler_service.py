@@ -26,6 +26,21 @@ DEFAULT_LINK_BPS = 50e6
 # Compressed bytes of one offloaded 640x480 frame (JPEG colour + PNG depth), measured on the
 # 7-Scenes data; scaled by pixel count when the edge reports its resolution.
 DEFAULT_FRAME_BYTES = 400_000.0
+# A frame's share of its fragment's bytes, against its compressed frame, until the edge has
+# measured it: fragments carry whole TSDF blocks with colour, so at 160x120 and 2 cm they cost
+# about 5x the frame's JPEG+PNG (the placement bench here: 14.7 MB of fragments for 80 frames
+# against 2.3 MB of offloaded frames); a prior that favours offloading on slow links.
+FRAGMENT_TO_FRAME_BYTES = 5.0
+# Per-frame track + fuse time on the bench host (320x240, design notes), for unmeasured nodes.
+BENCH_FRAME_S = 0.06
+
+
+def _prior_frame_s(prof: DeviceProfile) -> float:
+    """Per-frame time of a node that has measured nothing yet: the bench host's, scaled by the
+    profile's relative speed but never faster than the host the timings came from (a profile's
+    speed is a benchmark ratio; an emulated device runs on this host), so that an unmeasured
+    target is not preferred to a measured one on a promise."""
+    return max(BENCH_FRAME_S, prof.scaled_time_s(BENCH_FRAME_S))
 
 
 class SchedulerNode(Node):
@@ -74,7 +89,13 @@ class SchedulerNode(Node):
         try:
             with self._lock:
                 if tel.role == "edge":
-                    self.policy.update_edge(self._edge_obs(tel, prof))
+                    if tel.frames_left == 0:
+                        # Nothing left to place (an idle peer, a finished camera): a target only.
+                        self.policy.remove_edge(tel.node_id)
+                    else:
+                        self.policy.update_edge(self._edge_obs(tel, prof))
+                    if self.settings.scheduler.peers:
+                        self.policy.update_target(self._peer_obs(tel, prof))
                 elif tel.role == "cloud":
                     self.policy.update_target(self._cloud_obs(tel, prof))
         except ValueError as e:
@@ -82,19 +103,48 @@ class SchedulerNode(Node):
 
     @staticmethod
     def _edge_obs(tel: Telemetry, prof: DeviceProfile) -> EdgeObservation:
-        frame_s = tel.exec_ms.get("frame", 0.0) / 1e3
-        frames = max(1, tel.frames_done)
+        """The policy's view of an edge from its telemetry.
+
+        Times are the edge's own measurements on its own CPU (an emulated weak device is
+        throttled, so it measures slow); only a device that has measured nothing yet gets the
+        bench host's frame time scaled by its profile's relative speed.
+        """
+        frame_s = tel.exec_ms.get("frame", 0.0) / 1e3 or _prior_frame_s(prof)
+        frame_bytes = tel.offload_frame_bytes or DEFAULT_FRAME_BYTES
+        frag_bpf = tel.fragment_bytes_per_frame
+        if frag_bpf is None:
+            frag_bpf = FRAGMENT_TO_FRAME_BYTES * frame_bytes
         return EdgeObservation(
             edge_id=tel.node_id,
             profile=prof,
             fps_target=tel.fps_target or 30.0,
-            t_exec_local_s=prof.scaled_time_s(frame_s),
+            t_exec_local_s=frame_s,
             current_frequency_hz=prof.top_level.frequency_hz,
-            frame_bytes_offload=tel.offload_frame_bytes or DEFAULT_FRAME_BYTES,
-            fragment_bytes_per_frame=tel.bytes_sent / frames,
+            frame_bytes_offload=frame_bytes,
+            fragment_bytes_per_frame=frag_bpf,
             link_rate_bps=tel.link_rate_bps or DEFAULT_LINK_BPS,
             rtt_s=(tel.rtt_ms or 0.0) / 1e3,
             battery_pct=tel.battery_pct,
+            unix_s=tel.unix_s,
+            t_encode_s=tel.exec_ms.get("encode", 0.0) / 1e3,
+            lan_rate_bps=tel.lan_rate_bps,
+        )
+
+    @staticmethod
+    def _peer_obs(tel: Telemetry, prof: DeviceProfile) -> TargetObservation:
+        """An edge as a peer target: its capacity is its measured frame rate less its own camera's
+        while it still fuses its own frames locally."""
+        frame_s = tel.exec_ms.get("frame", 0.0) / 1e3 or _prior_frame_s(prof)
+        own_busy = (tel.frames_left or 0) > 0 and tel.placement == "local"
+        return TargetObservation(
+            target_id=tel.node_id,
+            kind="peer",
+            profile=prof,
+            capacity_fps=1.0 / max(frame_s, 1e-3),
+            load_fps=(tel.fps_target or 30.0) if own_busy else 0.0,
+            # Frames reach a peer over the local network; the origin's side of it is measured.
+            link_rate_bps=tel.lan_rate_bps or 1e9,
+            t_exec_s_per_frame=frame_s,
             unix_s=tel.unix_s,
         )
 
@@ -103,7 +153,7 @@ class SchedulerNode(Node):
         per_frame_s = tel.exec_ms.get("frame", 0.0) / 1e3
         # No offloaded frame measured yet: the bench host's frame time scaled by the profile.
         if per_frame_s <= 0:
-            per_frame_s = prof.scaled_time_s(0.06)
+            per_frame_s = _prior_frame_s(prof)
         return TargetObservation(
             target_id=tel.node_id,
             kind="cloud",
@@ -147,27 +197,38 @@ class SchedulerNode(Node):
             self.decisions_published += 1
 
     def _publish_fixed(self, placement: str, now: float) -> None:
+        """The configured placement for every edge heard from; ``peer:<id>`` only once that
+        peer's telemetry shows it is up (its subscriptions are declared before it reports), and
+        ``local`` for the peer itself, so that no frame is sent to a peer not yet listening."""
         assert self.session is not None
         with self._lock:
             edges = list(self.policy.edges)
+            heard = set(self.policy.targets)  # every edge that reports is a peer target
+        peer = placement[len("peer:") :] if placement.startswith("peer:") else None
         for eid in edges:
+            effective = placement
+            if peer is not None and (peer == eid or peer not in heard):
+                effective = "local"
             last = self._last_sent.get(eid)
-            if last is not None and now - last[1] < HEARTBEAT_S:
+            if last is not None and last[0] == effective and now - last[1] < HEARTBEAT_S:
                 continue
+            if last is not None and last[0] != effective:
+                self.changes += 1
             self._seq += 1
             msg = Decision(
                 edge_id=eid,
-                placement=placement,
+                placement=effective,
                 seq=self._seq,
                 unix_s=now,
-                reason="fixed by configuration (scheduler.fixed_placement)",
+                reason="fixed by configuration (scheduler.fixed_placement)"
+                + ("" if effective == placement else f"; {placement} not usable yet or for this edge"),
                 costs={},
                 dvfs_level=None,
                 frequency_hz=None,
             )
             self.session.put(self.keys.decision(eid), encode(msg), congestion_control=BLOCK)
-            self._last_sent[eid] = (placement, now)
-            self.placements[eid] = placement
+            self._last_sent[eid] = (effective, now)
+            self.placements[eid] = effective
             self.decisions_published += 1
 
     def main_loop(self) -> None:

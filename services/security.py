@@ -18,7 +18,10 @@ what the router forwards to the peer, so each grant below has both halves:
 
 - an edge ``E`` may put only ``<site>/edge/E/**`` (fragments, frames) and ``<site>/telemetry/E``,
   declare only its ``status/E`` queryable and ``alive/E`` token, and subscribe to (and be sent)
-  only ``decision/E`` and ``ack/E``;
+  only ``decision/E``, acks (``ack/*``: a peer relays fragments of other edges and needs their
+  acks), frames offloaded to it (``edge/*/peer/E/frames``) and its peers' session-closed
+  messages (``edge/*/peer/E/done``); a peer publishes relayed fragments under its own key
+  (``edge/E/relay/<origin>/fragment/<seq>``), so the put rule stays "own keys only";
 - only the scheduler puts ``decision/*`` (and it reads every ``telemetry/*``);
 - only the cloud puts ``ack/*`` and ``mesh`` and serves the ``mesh`` and ``control/<cloud>/*``
   queryables (it reads every ``edge/**``);
@@ -165,6 +168,18 @@ def access_control(
             _rule(f"{n}-alive-in", "ingress", ["liveliness_token"], [f"{P}/alive/{n}"]),
         ]
 
+    def edge_reads(e: str) -> list[str]:
+        """An edge's decisions; as a peer (placement ``peer:<e>``), the frames offloaded to it and
+        the acks of the origins whose fragments it relays (``ack/*``: acks carry only ids and
+        sequence numbers); as an origin, its peers' session-closed messages."""
+        return [
+            f"{P}/decision/{e}",
+            f"{P}/ack/{e}",
+            f"{P}/ack/*",
+            f"{P}/edge/*/peer/{e}/frames",
+            f"{P}/edge/*/peer/{e}/done",
+        ]
+
     def grant(n: str, own: list[dict[str, Any]]) -> None:
         rules.extend(own)
         subjects.append({"id": f"cn-{n}", "cert_common_names": [n]})
@@ -176,10 +191,8 @@ def access_control(
             [
                 *node_common(e),
                 _rule(f"{e}-put-in", "ingress", ["put"], [f"{P}/edge/{e}/**", f"{P}/telemetry/{e}"]),
-                _rule(
-                    f"{e}-sub-in", "ingress", ["declare_subscriber"], [f"{P}/decision/{e}", f"{P}/ack/{e}"]
-                ),
-                _rule(f"{e}-put-out", "egress", ["put"], [f"{P}/decision/{e}", f"{P}/ack/{e}"]),
+                _rule(f"{e}-sub-in", "ingress", ["declare_subscriber"], edge_reads(e)),
+                _rule(f"{e}-put-out", "egress", ["put"], edge_reads(e)),
             ],
         )
     s = scheduler

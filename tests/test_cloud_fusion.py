@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from itertools import zip_longest
+
 import numpy as np
 import pytest
 
-from cloud_node.fusion import CloudFusion, CloudParams
+from cloud_node.fusion import CloudFusion, CloudParams, EdgeMap
 from edge_node.pipeline import EdgeParams, EdgePipeline
 from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
 from evaluation import ate
@@ -80,12 +82,55 @@ def test_two_edges_join_with_no_prior(two_laps) -> None:
         )
     lap2[-1] = lap2[-1].model_copy(update={"final": True, "frames_total": 60})
     cf = CloudFusion()
-    for a, b in zip(lap1, lap2, strict=False):
-        cf.add_fragment(a)
-        cf.add_fragment(b)
+    for pair in zip_longest(lap1, lap2):
+        for f in pair:
+            if f is not None:
+                cf.add_fragment(f)
         cf.try_join()
         cf.optimise()
     assert cf.edges["a"].joined and cf.edges["b"].joined
     ts, T, ids = cf.trajectory()
     assert set(ids) == {"a", "b"} and len(ts) == 120
     assert ate(ts, T, ts_gt, G).ate_rmse_m < 0.05
+
+
+def test_edge_joins_through_a_loop_closure_when_map_registration_fails(two_laps) -> None:
+    """Map-to-map registration made impossible: a verified fragment pair still joins the edge."""
+    frags, ts_gt, G = two_laps
+    half = len(frags) // 2
+    T0 = frags[half].T_edge_frag
+    lap1 = [f.model_copy(update={"edge_id": "a"}) for f in frags[:half]]
+    lap2 = [
+        f.model_copy(
+            update={"edge_id": "b", "seq": f.seq - half, "T_edge_frag": np.linalg.inv(T0) @ f.T_edge_frag}
+        )
+        for f in frags[half:]
+    ]
+    params = CloudParams()
+    params.registration.min_fitness = 1.0  # no map registration can pass
+    cf = CloudFusion(params)
+    for pair in zip_longest(lap1, lap2):
+        for f in pair:
+            if f is not None:
+                cf.add_fragment(f)
+        cf.try_join()
+        cf.optimise()
+    assert cf.edges["b"].joined
+    assert any(j.success and j.result.reason.startswith("loop closure") for j in cf.joins)
+    assert any(lc.get("join") and lc["verified"] for lc in cf.loops)
+    ts, T, ids = cf.trajectory()
+    assert set(ids) == {"a", "b"} and len(ts) == 120
+    assert ate(ts, T, ts_gt, G).ate_rmse_m < 0.05
+
+
+def test_join_retries_back_off_geometrically() -> None:
+    cf = CloudFusion(CloudParams(join_retry_growth=0.5))
+    em = EdgeMap("b")
+    assert cf._should_try(em, (1, 1), complete=False)  # never tried
+    em.last_attempt = (2, 2)
+    assert not cf._should_try(em, (2, 2), complete=False)  # nothing new
+    assert not cf._should_try(em, (3, 2), complete=False)  # 25% growth < 50%
+    assert cf._should_try(em, (3, 3), complete=False)  # 50%
+    assert cf._should_try(em, (2, 3), complete=True)  # every edge complete: one more try
+    em.final_attempted = True
+    assert not cf._should_try(em, (2, 3), complete=True)

@@ -64,3 +64,32 @@ def test_live_switch_cloud_then_local(scene: Path, tmp_path: Path) -> None:  # n
         assert np.all(np.isfinite(T))
     finally:
         bench.close()
+
+
+def test_live_switch_peer_then_local(scene: Path, tmp_path: Path) -> None:  # noqa: F811
+    """edge0 offloads to edge1 (which fuses its own frames too and relays edge0's fragments);
+    the scheduler dies, edge0 falls back to local mid-sequence: every frame once, in order."""
+    bench = Bench(scene, tmp_path)
+    bench.settings.scheduler.fixed_placement = "peer:edge1"
+    bench.settings.edge.decision_timeout_s = 1.5
+    try:
+        bench.start()
+        bench.wait(
+            lambda st: "edge0" in st and st["edge0"].stats.get("frames_to_peer", 0) >= 5,
+            60,
+            "edge0 offloading to edge1",
+        )
+        bench.cluster.kill("scheduler")
+        final = bench.wait_finished()
+        st = bench.statuses()
+        s0, s1 = st["edge0"].stats, st["edge1"].stats
+        assert s0["placement_switches"] >= 2, s0  # local -> peer:edge1 -> local
+        assert 0 < s0["frames_to_peer"] < FRAMES // 2 and s0["offload_errors"] == 0
+        assert s0["fragments_local"] > 0 and s0["fragments_remote"] > 0
+        assert s1["frames_to_peer"] == 0 and s1["peer_frames_served"] == s0["frames_to_peer"]
+        assert s1["relayed_fragments"] > 0 and s1["relay_unacked"] == 0
+        assert final.stats["frames_offloaded_received"] == 0  # nothing went to the cloud
+        _check_complete(bench, final)  # every frame once, every fragment fused once
+        assert _ate(bench, scene) < 0.05
+    finally:
+        bench.close()

@@ -746,3 +746,63 @@ def test_scheduler_uses_freshest_cloud() -> None:
     sched.update_target(make_target("new-cloud", unix_s=99.0))
     decision = sched.decide(100.0)["e1"]
     assert decision.placement == CLOUD and decision.option.target_id == "new-cloud"
+
+
+# --- peers, overload, and the local network ---------------------------------------------------
+
+
+def test_peer_over_the_lan_when_the_uplink_is_slow() -> None:
+    # 50 kB frames over a 2 Mbit/s uplink take 0.2 s > 0.1 s period; over a 100 Mbit/s LAN 4 ms.
+    edge = make_edge(link_rate_bps=2e6, lan_rate_bps=100e6, t_exec_local_s=0.2)
+    peer = make_target("p1", kind="peer", link_rate_bps=1e9, load_fps=0.0)
+    cloud = make_target()
+    assert not evaluate_option(edge, CLOUD, cloud, Weights()).feasible
+    opt = evaluate_option(edge, "peer:p1", peer, Weights())
+    assert opt.feasible and opt.bottleneck_s == pytest.approx(0.01)  # the peer's compute
+    assert Scheduler().decide(100.0) == {}
+    sched = Scheduler(stale_after_s=100.0)
+    sched.update_edge(edge)
+    sched.update_target(cloud)
+    sched.update_target(peer)
+    assert sched.decide(100.0)["e1"].placement == "peer:p1"
+
+
+def test_a_serving_peer_fuses_its_own_frames_locally() -> None:
+    # e1 and e2 would each offload to the other; the one that serves stays local.
+    sched = Scheduler(stale_after_s=100.0)
+    for eid, other in (("e1", "e2"), ("e2", "e1")):
+        sched.update_edge(make_edge(eid, t_exec_local_s=0.09))
+        sched.update_target(make_target(eid, kind="peer", load_fps=0.0, t_exec_s_per_frame=0.001))
+        del other
+    decisions = sched.decide(100.0)
+    placements = {e: d.placement for e, d in decisions.items()}
+    served = {p[len("peer:") :] for p in placements.values() if p.startswith("peer:")}
+    assert served, placements
+    assert all(placements[s] == LOCAL for s in served), placements
+
+
+def test_when_nothing_keeps_up_the_least_overloaded_option_is_taken() -> None:
+    # Local takes 0.5 s per 0.1 s frame; the cloud's uplink 0.2 s: both infeasible, the cloud
+    # is closer to keeping up (2 periods against 5).
+    edge = make_edge(t_exec_local_s=0.5, link_rate_bps=2e6)
+    sched = Scheduler(stale_after_s=100.0)
+    sched.update_edge(edge)
+    sched.update_target(make_target())
+    d = sched.decide(100.0)["e1"]
+    assert d.placement == CLOUD and not d.option.feasible
+    # A cloud without spare capacity is still refused, overloaded or not.
+    sched2 = Scheduler(stale_after_s=100.0)
+    sched2.update_edge(edge)
+    sched2.update_target(make_target(load_fps=100.0))
+    assert sched2.decide(100.0)["e1"].placement == LOCAL
+
+
+def test_overloaded_target_taken_only_when_closer_to_keeping_up() -> None:
+    # Local needs 0.6 s per 0.1 s frame. The cloud has 4 fps spare of the 10 needed: it delivers
+    # a frame per 0.25 s, closer than local; with 1 fps spare (1 s per frame) local stays.
+    edge = make_edge(t_exec_local_s=0.6)
+    for load_fps, expect in ((96.0, CLOUD), (99.0, LOCAL), (100.0, LOCAL)):
+        sched = Scheduler(stale_after_s=100.0)
+        sched.update_edge(edge)
+        sched.update_target(make_target(load_fps=load_fps))
+        assert sched.decide(100.0)["e1"].placement == expect, load_fps

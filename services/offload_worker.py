@@ -1,0 +1,150 @@
+"""Fusing frames that another edge offloaded, with that edge's own pipeline code.
+
+Shared by the cloud (placement ``cloud``) and by a peer edge (placement ``peer:<id>``): both
+receive the same ``FramePacket`` / ``OffloadEnd`` protocol and run one :class:`EdgePipeline` per
+offloading edge, numbering fragments in the origin edge's sequence so that the cloud sees one
+unbroken stream whichever node fused each part of it. What happens to a fragment (stored and
+fused in the cloud, relayed to the cloud by a peer) is the caller's ``on_fragment`` callback.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from edge_node.offload import FrameDecodeError, decode_frame
+from edge_node.pipeline import EdgeParams, EdgePipeline
+from proto import Fragment, FramePacket, OffloadDone, OffloadEnd
+
+
+@dataclass
+class OffloadSession:
+    """One origin edge's open offload session on this node."""
+
+    session: int
+    pipeline: EdgePipeline
+    next_packet: int = 0
+    gaps: int = 0
+
+
+class OffloadWorkers:
+    """Per-origin pipelines for offloaded frames; one instance per serving node.
+
+    ``resume_seq(edge_id)`` answers where an origin should resume when it closes a session this
+    node does not know (nothing arrived, or the node restarted); ``None`` lets the origin keep
+    its own count. Not thread-safe: call it from one thread.
+    """
+
+    def __init__(
+        self,
+        params: EdgeParams,
+        on_fragment: Callable[[Fragment], None],
+        log: logging.Logger,
+        resume_seq: Callable[[str], int | None] | None = None,
+    ) -> None:
+        self.params = params
+        self._on_fragment = on_fragment
+        self._callback_s = 0.0
+        self.log = log
+        self.resume_seq = resume_seq or (lambda _edge_id: None)
+        self.sessions: dict[str, OffloadSession] = {}
+        self.frames_received = 0
+        self.frames_rejected = 0
+        self.frame_ms: list[float] = []
+        self.busy_s = 0.0
+        self.last_busy_s = 0.0
+        # Where each origin's fragment numbering stood when its last session here closed, and
+        # that close itself (a re-sent end of the same session gets the same answer).
+        self._last_next_seq: dict[str, int] = {}
+        self._last_done: dict[str, OffloadDone] = {}
+
+    def on_fragment(self, frag: Fragment) -> None:
+        """Hand a fragment on; its time (storing, fusing into the map, relaying) is not ours."""
+        t0 = time.perf_counter()
+        try:
+            self._on_fragment(frag)
+        finally:
+            self._callback_s += time.perf_counter() - t0
+
+    def handle(self, msg: FramePacket | OffloadEnd) -> OffloadDone | None:
+        """Process one message; an ``OffloadEnd`` returns the ``OffloadDone`` to send back.
+
+        ``busy_s`` grows by the time spent decoding, tracking and fusing the frame into its
+        fragment, not by what ``on_fragment`` does with a finished fragment; ``last_busy_s``
+        is that time for this message.
+        """
+        t0 = time.perf_counter()
+        cb0 = self._callback_s
+        try:
+            if isinstance(msg, FramePacket):
+                self.packet(msg)
+                return None
+            return self.end(msg)
+        finally:
+            self.last_busy_s = time.perf_counter() - t0 - (self._callback_s - cb0)
+            self.busy_s += self.last_busy_s
+
+    def packet(self, pkt: FramePacket) -> None:
+        """Track and fuse one offloaded frame (the first of a session only sets the reference)."""
+        edge_id = pkt.meta.edge_id
+        try:
+            frame = decode_frame(pkt)
+        except FrameDecodeError as e:
+            self.frames_rejected += 1
+            self.log.warning("offloaded frame refused: %s", e)
+            return
+        w = self.sessions.get(edge_id)
+        if pkt.fragment_seq_start is not None or w is None or w.session != pkt.session:
+            w = self.sessions[edge_id] = OffloadSession(
+                pkt.session, EdgePipeline(edge_id, frame.intrinsics, self.params)
+            )
+            w.pipeline.next_seq = pkt.fragment_seq_start or 0
+            if pkt.T_edge_cam_ref is not None:
+                w.pipeline.resume(frame.color, frame.depth_m, pkt.T_edge_cam_ref, w.pipeline.next_seq)
+                return
+        self.frames_received += 1
+        if pkt.seq != w.next_packet and w.next_packet:
+            w.gaps += abs(pkt.seq - w.next_packet)
+        w.next_packet = pkt.seq + 1
+        t0 = time.perf_counter()
+        frags = w.pipeline.process(frame)
+        self.frame_ms.append((time.perf_counter() - t0) * 1e3)
+        for frag in frags:
+            self.on_fragment(frag)
+
+    def end(self, end: OffloadEnd) -> OffloadDone:
+        """Close a session: flush (or finish, at the end of the stream) its open fragment."""
+        w = self.sessions.get(end.edge_id)
+        last = self._last_done.get(end.edge_id)
+        if (w is None or w.session != end.session) and last is not None and last.session == end.session:
+            self.log.info("offload session %d of %s: end re-sent, answered again", end.session, end.edge_id)
+            return last
+        if w is None or w.session != end.session:
+            known = self.resume_seq(end.edge_id)
+            if known is None:
+                known = self._last_next_seq.get(end.edge_id, 0)
+            self.log.error("offload session %d of %s unknown here", end.session, end.edge_id)
+            return OffloadDone(
+                edge_id=end.edge_id,
+                session=end.session,
+                next_fragment_seq=known,
+                frames_processed=0,
+                frames_lost=end.frames_sent,
+            )
+        frag = w.pipeline.finish(frames_total=end.frames_total) if end.end_of_stream else w.pipeline.flush()
+        if frag is not None:
+            self.on_fragment(frag)
+        del self.sessions[end.edge_id]
+        self._last_next_seq[end.edge_id] = w.pipeline.next_seq
+        done = OffloadDone(
+            edge_id=end.edge_id,
+            session=end.session,
+            next_fragment_seq=w.pipeline.next_seq,
+            frames_processed=w.pipeline.stats.frames,
+            frames_lost=w.pipeline.stats.frames_lost + w.gaps,
+            T_edge_cam_last=w.pipeline.T_edge_cam_last,
+        )
+        self._last_done[end.edge_id] = done
+        return done

@@ -1,0 +1,240 @@
+"""Emulated links and CPUs, peer placement end to end, and the placement bench's JSON.
+
+The peer test runs the real services as processes (``run_local``): a camera edge offloads its
+frames to an idle peer edge, which fuses them with the edge pipeline and relays the fragments
+to the cloud; the cloud's trajectory must hold every frame once.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.placement import (
+    ROW_KEYS,
+    EdgeSpec,
+    PlacementBenchError,
+    Scenario,
+    run_scenario,
+    settings_for,
+    targets,
+)
+from proto import Keys
+from proto.errors import BadKey
+from proto.keys import edge_id_from_key, parse_fragment_key, parse_relay_fragment_key
+from services.config import Settings
+from services.edge import CpuThrottle, LinkError, LinkShaper, TokenBucket
+from services.orchestrator import edge_parts, edge_settings
+from services.security import access_control
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, dt: float) -> None:
+        self.t += dt
+
+
+def test_token_bucket_paces_back_to_back_payloads_at_the_rate() -> None:
+    clock = FakeClock()
+    tb = TokenBucket(8e6, burst_bytes=1000, clock=clock)  # 1 MB/s
+    waits = [tb.take(100_000, sleep=clock.sleep) for _ in range(5)]
+    # The first payload spends the 1000-byte credit; each later one waits its full 0.1 s.
+    assert waits[0] == pytest.approx(0.099)
+    assert waits[1:] == pytest.approx([0.1] * 4)
+    assert clock.t - 100.0 == pytest.approx(0.499)
+    # An idle link earns at most the burst back.
+    clock.t += 10.0
+    assert tb.reserve(1000) == 0.0
+    assert tb.reserve(1000) == pytest.approx(1000 * 8 / 8e6)
+
+
+def test_token_bucket_real_time_rate() -> None:
+    tb = TokenBucket(4e6)
+    t0 = time.perf_counter()
+    for _ in range(10):
+        tb.take(10_000)  # 100 kB at 4 Mbit/s: 0.2 s
+    dt = time.perf_counter() - t0
+    assert 0.18 < dt < 0.4, dt
+
+
+def test_link_schedule_drops_the_rate_mid_run() -> None:
+    clock = FakeClock()
+    link = LinkShaper(100e6, [(5.0, 2e6)], burst_bytes=1, clock=clock)
+    link.start()
+    assert link.rate_at(0.0) == 100e6 and link.rate_at(4.99) == 100e6 and link.rate_at(5.0) == 2e6
+    fast = link.take(25_000)
+    clock.t += 6.0
+    slow = link.take(25_000)
+    assert fast == pytest.approx(25_000 * 8 / 100e6, rel=1e-3)
+    assert slow == pytest.approx(25_000 * 8 / 2e6, rel=1e-3)
+    assert slow / fast == pytest.approx(50, rel=1e-3)
+
+
+def test_link_and_cpu_settings_refuse_bad_values() -> None:
+    with pytest.raises(LinkError):
+        TokenBucket(0)
+    with pytest.raises(LinkError):
+        LinkShaper(1e6, [(-1.0, 1e6)])
+    with pytest.raises(LinkError):
+        CpuThrottle(0.0)
+    with pytest.raises(ValueError, match="link_rate_schedule"):
+        Settings(edge={"link_rate_schedule": [(1.0, 0.0)]})
+    with pytest.raises(ValueError):
+        Settings(edge={"cpu_share": 1.5})
+
+
+def test_cpu_throttle_stretches_compute_by_one_over_share() -> None:
+    th = CpuThrottle(0.25)
+    t0 = time.perf_counter()
+    stall = th.after(0.02)
+    assert stall == pytest.approx(0.06)
+    assert time.perf_counter() - t0 >= 0.06
+    assert CpuThrottle(1.0).after(0.5) == 0.0
+
+
+def test_peer_keys_and_relay_key_round_trip() -> None:
+    k = Keys("s1")
+    assert k.peer_frames("e0", "e1") == "edgerecon/v1/s1/edge/e0/peer/e1/frames"
+    assert k.peer_frames_for("e1") == "edgerecon/v1/s1/edge/*/peer/e1/frames"
+    assert k.peer_done("e1", "e0") == "edgerecon/v1/s1/edge/e1/peer/e0/done"
+    key = k.relay_fragment("e1", "e0", 12)
+    assert key == "edgerecon/v1/s1/edge/e1/relay/e0/fragment/12"
+    assert parse_relay_fragment_key(key) == ("s1", "e1", "e0", 12)
+    with pytest.raises(BadKey):
+        parse_fragment_key(key)  # not an edge's own fragment key
+    for bad in (
+        "edgerecon/v1/s1/edge/e1/relay/e0/fragment/01",
+        "edgerecon/v1/s1/edge/e1/relay/*/fragment/1",
+        "edgerecon/v1/s1/edge/e1/peer/e0/fragment/1",
+        k.fragment("e0", 1),
+    ):
+        with pytest.raises(BadKey):
+            parse_relay_fragment_key(bad)
+    with pytest.raises(BadKey):
+        k.peer_frames("e0", "e/1")
+    assert edge_id_from_key(k.frames("e0")) == "e0"
+
+
+def test_acl_lets_a_peer_read_frames_for_it_but_publish_only_its_own_keys() -> None:
+    acl = access_control(["edge0", "edge1"], "s1")
+    rules = {r["id"]: r for r in acl["rules"]}
+    P = "edgerecon/v1/s1"
+    assert rules["edge1-put-in"]["key_exprs"] == [f"{P}/edge/edge1/**", f"{P}/telemetry/edge1"]
+    sub = rules["edge1-sub-in"]["key_exprs"]
+    assert f"{P}/edge/*/peer/edge1/frames" in sub and f"{P}/edge/*/peer/edge1/done" in sub
+    assert f"{P}/edge/*/peer/edge0/frames" not in sub  # not another peer's frames
+    assert f"{P}/decision/edge1" in sub and f"{P}/decision/edge0" not in sub
+
+
+def test_edge_parts_and_overrides() -> None:
+    assert edge_parts(10, 2, None) == [(0, 5), (5, 10)]
+    assert edge_parts(10, 3, [6, 0, 4]) == [(0, 6), (6, 6), (6, 10)]
+    for bad in ([5], [5, -1], [0, 0], [8, 8]):
+        with pytest.raises(ValueError, match="edge_frames"):
+            edge_parts(10, 2, bad)
+    base = Settings()
+    base.run.edge_overrides = {"edge1": {"cpu_share": 0.5, "profile": "raspberry-pi-5"}}
+    es = edge_settings(base, "edge1", "synthetic", 6, 6)
+    assert es.edge.serve_only and es.edge.cpu_share == 0.5 and es.edge.profile == "raspberry-pi-5"
+    es0 = edge_settings(base, "edge0", "synthetic", 0, 6)
+    assert not es0.edge.serve_only and (es0.edge.start, es0.edge.stop) == (0, 6) and es0.edge.cpu_share == 1
+
+
+def test_bench_settings_and_targets() -> None:
+    from bench.placement import SCENARIOS
+
+    sc = SCENARIOS["link-drops-mid-run"]
+    s = settings_for(sc, "scheduled", 120)
+    assert s.scheduler.fixed_placement is None and s.run.edge_frames == [120, 0]
+    assert s.run.edge_overrides["edge0"]["link_rate_schedule"] == [(6.0, 2e6)]  # halfway of 12 s
+    assert settings_for(sc, "peer", 120).scheduler.fixed_placement == "peer:edge1"
+    with pytest.raises(PlacementBenchError):
+        settings_for(sc, "nowhere", 120)
+    rows = [
+        {"placement": p, "edp_js": e, "fscore": f}
+        for p, e, f in (
+            ("local", 10.0, 0.9),
+            ("peer", 30.0, 0.9),
+            ("cloud", 8.0, 0.91),
+            ("scheduled", 8.2, 0.9),
+        )
+    ]
+    t = targets(rows, static=True)
+    assert t["best_fixed"] == "cloud" and t["edp_ratio_to_best"] == pytest.approx(8.2 / 8.0)
+    assert t["edp_ratio_to_worst"] == pytest.approx(8.2 / 30.0) and t["met"]
+    assert not targets(rows, static=False)["met"]  # 1.025 > 0.7
+
+
+TINY = Scenario(
+    "tiny-peer",
+    "a throttled camera offloading to an idle peer over emulated links (test)",
+    (EdgeSpec("raspberry-pi-5", cpu_share=0.5, link_bps=50e6), EdgeSpec("bench-host", camera=False)),
+    peer="edge1",
+    frames=30,
+)
+
+
+def test_peer_placement_end_to_end_and_bench_json(tmp_path: Path) -> None:
+    entry, details = run_scenario(TINY, tmp_path, placements=("peer",))
+    # The bench's JSON schema, exactly the issue's keys.
+    assert entry["scenario"] == "tiny-peer" and [r["placement"] for r in entry["rows"]] == ["peer"]
+    row = entry["rows"][0]
+    assert tuple(row) == ROW_KEYS
+    assert row["energy_j"] > 0 and row["edp_js"] > 0 and row["bytes"] > 0
+    assert row["frame_ms_p95"] >= row["frame_ms_p50"] > 0
+    assert row["fscore"] > 0.6 and row["ate_rmse_m"] < 0.05, row
+    json.dumps(entry, allow_nan=False)
+    assert set(details["runs"][0]["energy_by_node_j"]) == {"edge0", "edge1", "cloud"}
+
+    run = tmp_path / "tiny-peer" / "peer"
+    report = json.loads((run / "report.json").read_text())
+    e0, e1 = report["per_edge"]["edge0"], report["per_edge"]["edge1"]
+    # The camera started local (until the first decision), then sent frames to the peer.
+    assert e0["frames_to_peer"] > 15 and e0["placement_switches"] >= 1 and e0["offload_errors"] == 0
+    assert e1["peer_frames_served"] == e0["frames_to_peer"] and e1["relayed_fragments"] > 0
+    assert report["cloud"]["fragments_fused"] == report["cloud"]["fragments_stored"] == e0["fragments"]
+    assert report["cloud"]["fragments_duplicate"] == 0
+    # The emulated uplink is what the edge measured (from its real transfers).
+    assert 0.8 * 50e6 < e0["link_rate_bps"] < 1.3 * 50e6
+    ts = np.loadtxt(run / "trajectory.txt")[:, 0]
+    assert len(ts) == 30 and len(np.unique(ts)) == 30  # every frame once, across the switch
+    edges = (run / "trajectory_edges.txt").read_text().split()
+    assert set(edges) == {"edge0"}  # fused by the peer, but in the origin's stream
+
+
+def test_realtime_edge_drops_frames_when_behind(tmp_path: Path) -> None:
+    """An edge 0.2 s late for its frames with drop_behind_s=0.1 drops them and counts them."""
+    from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
+    from edge_node.sources.tum import write_tum_folder
+    from services.edge import EdgeNode
+
+    cfg = SyntheticConfig.from_preset("room", frames=6, laps=0.1, width=80, height=60, fps_hz=10.0)
+    src = SyntheticSource(cfg)
+    write_tum_folder(tmp_path / "scene", src, fps_hz=src.fps_hz)
+    s = Settings()
+    s.edge.dataset = str(tmp_path / "scene")
+    s.edge.realtime = True
+    s.edge.drop_behind_s = 0.1
+    s.edge.spill_dir = tmp_path / "spill"
+    node = EdgeNode(s)
+    node.t_run_start = time.time() - 0.35  # frames 0..3 were due 0.35..0.05 s ago
+    assert not node._pace(0.1)  # frame 0: 0.35 s late
+    node.frames_seen = 3
+    assert node._pace(0.1)  # frame 3: 0.05 s late, within 0.1 s
+    node.frames_seen = 5
+    t0 = time.time()
+    assert node._pace(0.1)  # frame 5 is due in 0.15 s: wait for it
+    assert time.time() - t0 >= 0.1
+    s.edge.drop_behind_s = None
+    node.frames_seen = 0
+    assert node._pace(0.1)  # never drops
+    assert node.stats()["frames_dropped"] == 0  # counted by the main loop, not by _pace
