@@ -132,11 +132,15 @@ def run(
     config: ConfigOpt = None,
     quiet: QuietOpt = False,
     tls: Annotated[bool, typer.Option(help="mutual TLS and access control between the processes")] = False,
+    seal: Annotated[
+        bool, typer.Option(help="seal fragments and frames end to end (ChaCha20-Poly1305, a fresh key)")
+    ] = False,
 ) -> None:
     """Reconstruct a dataset with router, scheduler, cloud and N edges as processes on this machine."""
     from edge_node.sources import SourceError, open_source
 
-    settings = _settings(config, {"run": {"quiet": quiet, **({"tls": True} if tls else {})}})
+    run_over = {"quiet": quiet, **({"tls": True} if tls else {}), **({"seal": True} if seal else {})}
+    settings = _settings(config, {"run": run_over})
     try:
         n_frames = len(open_source(dataset))
     except SourceError as e:
@@ -225,6 +229,21 @@ def certs(
         _fail(str(e))
     made = ", ".join(res["created"]) or "nothing (all present)"
     console.print(f"{out}: created {made}; {len(res['nodes'])} node certificates")
+
+
+@app.command("seal-key")
+def seal_key(
+    out: Annotated[Path, typer.Option("--out", "-o", help="key file to write (hex, mode 0600)")],
+    force: Annotated[bool, typer.Option(help="overwrite an existing key file")] = False,
+) -> None:
+    """Create a 32-byte key for end-to-end sealing (settings: sealing.enabled, sealing.key_file)."""
+    from proto.sealing import SealingKeyError, write_key_file
+
+    try:
+        write_key_file(out, overwrite=force)
+    except (SealingKeyError, FileExistsError, OSError) as e:
+        _fail(str(e))
+    console.print(f"{out}: new sealing key (give the same file to every edge and the cloud)")
 
 
 @app.command("eval")
@@ -319,6 +338,17 @@ def bench_placement(
         _bench(lambda: run_placement_bench(scenario, json_out, frames=frames, quiet=quiet))
     except PlacementBenchError as e:
         _fail(str(e))
+
+
+@bench_app.command("security")
+def bench_security(
+    json_out: Annotated[Path, typer.Option("--json", help="write the figures here")] = Path("security.json"),
+    quiet: QuietOpt = False,
+) -> None:
+    """Cost of end-to-end sealing: time per MB and E_security = P_active * T_encrypt per device."""
+    from bench.security import run_security_bench
+
+    _bench(lambda: run_security_bench(json_out, quiet=quiet))
 
 
 def _bench(fn) -> None:

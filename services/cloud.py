@@ -34,6 +34,7 @@ from proto import (
     encode,
 )
 from proto.keys import parse_fragment_key, parse_relay_fragment_key
+from proto.sealing import SealingError, is_sealed, load_key, open_sealed
 from scheduler.profiles import load_profile
 from services.config import Settings
 from services.offload_worker import OffloadWorkers
@@ -47,6 +48,10 @@ class CloudNode(Node):
         cs = settings.cloud
         super().__init__(settings, cs.id, cs.profile)
         self.limits = settings.limits()
+        sl = settings.sealing
+        self.seal_key = load_key(sl.key_file) if sl.enabled and sl.key_file is not None else None
+        self.unauthenticated = 0  # sealed payloads that did not open (wrong key, tampered, replayed)
+        self.open_s = 0.0
         self.fusion = CloudFusion(cs.params)
         self.store = FragmentStore(cs.store_path)
         self.out_dir = Path(cs.output_dir)
@@ -108,16 +113,36 @@ class CloudNode(Node):
         # Acked to the origin edge, whose stream it belongs to (the peer listens there too).
         self._ingest_fragment(sample, key, edge_id, seq, t_recv)
 
+    def _unseal(self, key: str, data: bytes) -> bytes:
+        """The plain payload of a sample on ``key``; raises ``SealingError`` for one that does not
+        open, or that comes unsealed while sealing is on (or sealed while it is off)."""
+        if self.seal_key is None:
+            if is_sealed(data):
+                raise SealingError("payload is sealed but this cloud has no sealing key (sealing.key_file)")
+            return data
+        t0 = time.perf_counter()
+        try:
+            return open_sealed(data, self.seal_key, key.encode())
+        finally:
+            self.open_s += time.perf_counter() - t0
+
     def _ingest_fragment(self, sample: zenoh.Sample, key: str, edge_id: str, seq: int, t_recv: float) -> None:
         try:
-            frag = decode(sample.payload.to_bytes(), Fragment, limits=self.limits)
+            data = self._unseal(key, sample.payload.to_bytes())
+        except SealingError as e:
+            # No "rejected" ack: a forged sample must not make the edge drop a good fragment.
+            self.unauthenticated += 1
+            self._reject(key, f"not authenticated: {e}", None)
+            return
+        try:
+            frag = decode(data, Fragment, limits=self.limits)
         except ProtoError as e:
             self._reject(key, str(e), (edge_id, seq))
             return
         if frag.edge_id != edge_id or frag.seq != seq:
             self._reject(key, f"payload is {frag.edge_id}/{frag.seq} but the key says {edge_id}/{seq}", None)
             return
-        new = self.store.put(edge_id, seq, sample.payload.to_bytes())
+        new = self.store.put(edge_id, seq, data)  # the opened bytes: one format in the store
         assert self.session is not None
         ack = Ack(edge_id=edge_id, seq=seq, status="stored" if new else "duplicate")
         self.session.put(self.keys.ack(edge_id), encode(ack), congestion_control=BLOCK)
@@ -130,9 +155,11 @@ class CloudNode(Node):
     def _on_frames(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
-            msg = decode(sample.payload.to_bytes(), (FramePacket, OffloadEnd), limits=self.limits)
+            data = self._unseal(key, sample.payload.to_bytes())
+            msg = decode(data, (FramePacket, OffloadEnd), limits=self.limits)
         except ProtoError as e:
             self.frames_rejected += 1
+            self.unauthenticated += isinstance(e, SealingError)
             self.log.warning("refused frame on %s: %s", key, e)
             return
         edge_id = msg.meta.edge_id if isinstance(msg, FramePacket) else msg.edge_id
@@ -344,6 +371,9 @@ class CloudNode(Node):
         return f | {
             "fragments_stored": self.store.count(),
             "fragments_rejected": self.rejected,
+            "payloads_unauthenticated": self.unauthenticated,
+            "sealing": self.seal_key is not None,
+            "open_ms_total": self.open_s * 1e3,
             "fragments_duplicate": self.duplicates,
             "fragments_reloaded": self.reloaded,
             "frames_offloaded_received": self.workers.frames_received,

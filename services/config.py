@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from cloud_node.fusion import CloudParams
@@ -142,9 +142,31 @@ class SchedulerSection(BaseModel):
     )
 
 
+class SealingSection(BaseModel):
+    """End-to-end sealing (ChaCha20-Poly1305, proto/sealing.py) of fragments and offloaded frames,
+    edge to cloud (or peer), on top of TLS: the router and relays see only sealed bytes."""
+
+    enabled: bool = False
+    key_file: Path | None = Field(None, description="32-byte key: raw, 64 hex digits or base64")
+
+    @field_validator("key_file")
+    @classmethod
+    def _exists(cls, v: Path | None) -> Path | None:
+        if v is not None and not Path(v).is_file():
+            raise ValueError(f"sealing key file {v} does not exist (make one: edgerecon seal-key --out FILE)")
+        return v
+
+    @model_validator(mode="after")
+    def _key_when_enabled(self) -> SealingSection:
+        if self.enabled and self.key_file is None:
+            raise ValueError("sealing.enabled needs sealing.key_file")
+        return self
+
+
 class RunSection(BaseModel):
     edges: int = Field(2, ge=1, le=64)
     tls: bool = Field(False, description="mTLS + access control between the local run's processes")
+    seal: bool = Field(False, description="seal fragments and frames end to end with a fresh key")
     port: int = Field(0, ge=0, le=65535, description="router TCP port; 0 picks a free one")
     startup_timeout_s: float = Field(60.0, gt=0)
     timeout_s: float = Field(1800.0, gt=0)
@@ -171,6 +193,7 @@ class Settings(BaseSettings):
     cloud: CloudSection = Field(default_factory=CloudSection)
     scheduler: SchedulerSection = Field(default_factory=SchedulerSection)
     run: RunSection = Field(default_factory=RunSection)
+    sealing: SealingSection = Field(default_factory=SealingSection)
 
     def limits(self) -> Limits:
         return Limits(max_payload_bytes=self.max_payload_bytes)

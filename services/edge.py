@@ -43,6 +43,7 @@ from proto import (
     decode,
     encode,
 )
+from proto.sealing import load_key, open_sealed, seal
 from scheduler.profiles import load_profile
 from services.config import Settings
 from services.offload_worker import OffloadWorkers
@@ -199,6 +200,10 @@ class EdgeNode(Node):
         self.pipeline = EdgePipeline(es.id, self.source.intrinsics, es.params)
         self.device = load_profile(es.profile)
         self.limits = settings.limits()
+        sl = settings.sealing
+        self.seal_key = load_key(sl.key_file) if sl.enabled and sl.key_file is not None else None
+        self.seal_s = 0.0  # time spent sealing and opening payloads (E_security = P_active * T)
+        self.bytes_sealed = 0
         self._lock = threading.Lock()
         self.outbox = Outbox(es.outbox_memory_bytes, es.spill_dir / es.id)
         self.acked: set[int] = set()
@@ -259,6 +264,25 @@ class EdgeNode(Node):
         self.relay_bytes = 0
 
     # -- transport ---------------------------------------------------------------------------
+    def _seal(self, key: str, payload: bytes) -> bytes:
+        """The payload sealed for ``key`` when sealing is on (bound to the key expression)."""
+        if self.seal_key is None:
+            return payload
+        t0 = time.perf_counter()
+        out = seal(payload, self.seal_key, key.encode())
+        self.seal_s += time.perf_counter() - t0
+        self.bytes_sealed += len(payload)
+        return out
+
+    def _unseal(self, key: str, data: bytes) -> bytes:
+        """Inverse of :meth:`_seal`; raises ``SealingError`` (a ProtoError) for what does not open."""
+        if self.seal_key is None:
+            return data
+        t0 = time.perf_counter()
+        out = open_sealed(data, self.seal_key, key.encode())
+        self.seal_s += time.perf_counter() - t0
+        return out
+
     def _put(self, key: str, payload: bytes, *, lan: bool = False) -> float:
         """Put one payload through the (emulated) link; returns the seconds it took.
 
@@ -336,7 +360,8 @@ class EdgeNode(Node):
     def _on_peer_frames(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
-            msg = decode(sample.payload.to_bytes(), (FramePacket, OffloadEnd), limits=self.limits)
+            data = self._unseal(key, sample.payload.to_bytes())
+            msg = decode(data, (FramePacket, OffloadEnd), limits=self.limits)
         except ProtoError as e:
             self.log.warning("refused peer frame on %s: %s", key, e)
             return
@@ -349,8 +374,8 @@ class EdgeNode(Node):
     # -- serving as a peer -------------------------------------------------------------------
     def _relay(self, frag: Fragment) -> None:
         """A fragment fused here for another edge: to the cloud under our relay key, kept until acked."""
-        payload = encode(frag, limits=self.limits)
         key = self.keys.relay_fragment(self.node_id, frag.edge_id, frag.seq)
+        payload = self._seal(key, encode(frag, limits=self.limits))
         box = self.relay_outboxes.get(frag.edge_id)
         if box is None:
             es = self.settings.edge
@@ -393,8 +418,9 @@ class EdgeNode(Node):
 
     # -- messages out ------------------------------------------------------------------------
     def _send(self, frag: Fragment) -> None:
-        payload = encode(frag, limits=self.limits)
         key = self.keys.fragment(self.node_id, frag.seq)
+        # Sealed once: the outbox (and its spill files) hold sealed bytes, resends re-send them.
+        payload = self._seal(key, encode(frag, limits=self.limits))
         self.outbox.add(frag.seq, key, payload, time.time())
         self._restart_ack_timer(self.outbox, frag.seq, self._put(key, payload))
         self.fragment_bytes += len(payload)
@@ -501,7 +527,8 @@ class EdgeNode(Node):
         self.switches += 1
 
     def _put_frame(self, payload: bytes) -> float:
-        return self._put(self._frames_key(), payload, lan=self.mode != "cloud")
+        key = self._frames_key()
+        return self._put(key, self._seal(key, payload), lan=self.mode != "cloud")
 
     def _offload(self, frame: Any) -> None:
         t0 = time.perf_counter()
@@ -715,7 +742,7 @@ class EdgeNode(Node):
         st = self.pipeline.stats
         end = self.t_run_end or time.time()
         wall_s = max(1e-9, end - self.t_run_start)
-        t_exec_s = (sum(self.local_ms) + sum(self.offload_ms) + sum(self.peer_ms)) / 1e3
+        t_exec_s = (sum(self.local_ms) + sum(self.offload_ms) + sum(self.peer_ms)) / 1e3 + self.seal_s
         t_idle_s = max(0.0, wall_s - t_exec_s)
         d = self.device
         energy_j = d.p_idle_w * t_idle_s + d.p_active_w * t_exec_s + d.radio_j_per_byte * self.bytes_sent
@@ -758,6 +785,10 @@ class EdgeNode(Node):
             "frame_ms_p95": float(np.percentile(ms, 95)),
             "stage_ms_total": st.stage_ms,
             "bytes_sent": self.bytes_sent,
+            "sealing": self.seal_key is not None,
+            "seal_ms_total": self.seal_s * 1e3,
+            "bytes_sealed": self.bytes_sealed,
+            "energy_security_j": self.device.p_active_w * self.seal_s,
             "fragment_bytes": self.fragment_bytes,
             "raw_rgbd_bytes": self.raw_rgbd_bytes,
             "offload_frame_bytes": self.offload_frame_bytes,

@@ -225,6 +225,13 @@ def run_local(
     cluster = LocalCluster(base, work)
     keys = Keys(base.site)
     edge_ids = [f"edge{i}" for i in range(n_edges)]
+    if settings.run.seal:
+        from proto.sealing import write_key_file
+
+        key_file = work / "sealing.key"
+        write_key_file(key_file, overwrite=True)
+        base.sealing.enabled = True
+        base.sealing.key_file = key_file.resolve()
     if settings.run.tls:
         from services.certs import make_certs
 
@@ -373,6 +380,9 @@ def build_report(
                 "frames_done",
                 "frames_integrated",
                 "frames_skipped",
+                "sealing",
+                "seal_ms_total",
+                "energy_security_j",
                 "cache_hits",
                 "cache_accesses",
                 "cache_hit_ratio",
@@ -409,6 +419,8 @@ def build_report(
             "fragments_stored",
             "fragments_rejected",
             "fragments_duplicate",
+            "payloads_unauthenticated",
+            "sealing",
             "anchor_edge",
             "registration_attempts",
             "fragment_to_mesh_ms_p50",
