@@ -7,7 +7,7 @@ PYTEST_ARGS ?=
 export OPENBLAS_NUM_THREADS ?= 1
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: deps venv demo test test-deps test-compose lint format clean
+.PHONY: deps venv demo test test-deps test-compose test-overload lint format clean
 
 # Open3D's wheels link against libusb-1.0 from Debian.
 deps:
@@ -35,7 +35,12 @@ test-deps:
 	  { $(SUDO) apt-get update -qq && $(SUDO) env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }; }
 
 test: venv test-deps
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -m "not overload" $(PYTEST_ARGS)
+
+# 8 edges in real time for 5 minutes against one cloud (about 7 minutes). Not part of `make test`
+# yet: the cloud stops keeping up with eight joined edges (see the overload row in README.md).
+test-overload: venv
+	$(BIN)/python -m pytest tests/test_overload.py -m overload -s $(PYTEST_ARGS)
 
 # The docker compose bench (installs docker.io/docker-compose/debootstrap, starts dockerd).
 test-compose: venv

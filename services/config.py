@@ -57,6 +57,9 @@ class EdgeSection(BaseModel):
     serve_only: bool = Field(False, description="read no frames: only fuse frames peers offload here")
     profile: str = "bench-host"
     ack_timeout_s: float = Field(2.0, gt=0)
+    ack_backoff_max_s: float = Field(
+        8.0, gt=0, description="re-send waits double per attempt (from ack_timeout_s) up to this"
+    )
     outbox_memory_bytes: int = Field(64 * 1024 * 1024, ge=0, description="unacked bytes kept in memory")
     spill_dir: Path = Field(Path("edge-spill"), description="where unacked fragments spill past that")
     follow_scheduler: bool = Field(True, description="offload when the scheduler says so")

@@ -579,8 +579,9 @@ class EdgeNode(Node):
     def _resend_due(self) -> None:
         now = time.time()
         timeout = self.settings.edge.ack_timeout_s
+        cap = self.settings.edge.ack_backoff_max_s
         for box in [self.outbox, *list(self.relay_outboxes.values())]:
-            for seq, key in box.due(now, timeout):
+            for seq, key in box.due(now, timeout, cap):
                 payload = box.payload(seq)
                 if payload is None:
                     continue

@@ -69,9 +69,17 @@ class Outbox:
                 item.path.unlink(missing_ok=True)
             return item
 
-    def due(self, now: float, timeout_s: float) -> list[tuple[int, str]]:
+    def due(self, now: float, timeout_s: float, max_timeout_s: float | None = None) -> list[tuple[int, str]]:
+        """Items whose ack is overdue. The wait doubles with every attempt up to ``max_timeout_s``
+        (exponential back-off): a cloud that is slow, not gone, is not buried under re-sends of
+        everything it has not yet had time to acknowledge."""
+        cap = timeout_s if max_timeout_s is None else max(timeout_s, max_timeout_s)
         with self._lock:
-            return [(i.seq, i.key) for i in self._items.values() if now - i.last_sent >= timeout_s]
+            return [
+                (i.seq, i.key)
+                for i in self._items.values()
+                if now - i.last_sent >= min(cap, timeout_s * 2.0 ** min(i.attempts - 1, 16))
+            ]
 
     def payload(self, seq: int) -> bytes | None:
         with self._lock:

@@ -37,3 +37,16 @@ def test_due_and_mark_sent(tmp_path: Path) -> None:
     box.mark_sent(1, now=6.0)
     assert box.due(now=7.0, timeout_s=2.0) == [(2, "k/2")]
     assert box.memory_bytes == 2
+
+
+def test_resend_wait_doubles_per_attempt_up_to_the_cap(tmp_path: Path) -> None:
+    box = Outbox(memory_limit_bytes=10**6, spill_dir=tmp_path)
+    box.add(1, "k/1", b"a", now=0.0)
+    sent = 0.0
+    for wait in (2.0, 4.0, 8.0, 8.0, 8.0):  # 2 s, doubled per attempt, capped at 8 s
+        assert not box.due(now=sent + wait - 0.01, timeout_s=2.0, max_timeout_s=8.0)
+        assert box.due(now=sent + wait, timeout_s=2.0, max_timeout_s=8.0) == [(1, "k/1")]
+        sent += wait
+        box.mark_sent(1, now=sent)
+    # Without a cap the wait stays at the timeout (the old behaviour).
+    assert box.due(now=sent + 2.0, timeout_s=2.0) == [(1, "k/1")]
