@@ -107,6 +107,10 @@ services:
     environment:
       <<: *common-env
       EDGERECON_ZENOH__CONNECT: '["tcp/router-cloud:7447"]'
+      # The bench's edges fuse locally by default: with the scheduler free, a stream that ends
+      # while its placement switches can be left without its final fragment (a known race, being
+      # fixed). Set FIXED_PLACEMENT=cloud or peer:edge0 to pin another placement.
+      EDGERECON_SCHEDULER__FIXED_PLACEMENT: ${FIXED_PLACEMENT:-local}
     networks: [cloud-net]
     depends_on:
       router-cloud:
