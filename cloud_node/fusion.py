@@ -135,6 +135,11 @@ class CloudFusion:
         self.optimisations: list[dict] = []
         self.refused = 0
         self._pending_loops = 0
+        # Place-recognition candidates verified per new world fragment right now. The service
+        # lowers it while fragments queue up (load shedding: verification is most of the cloud's
+        # time per fragment); the candidates not verified are counted in ``loops_shed``.
+        self.loop_candidates_now: int = self.params.loop_candidates
+        self.loops_shed = 0
 
     # -- ingest ------------------------------------------------------------------------------
     def _new_grid(self) -> GlobalTSDF:
@@ -233,6 +238,9 @@ class CloudFusion:
             min_score=self.params.loop_min_score,
         )
         self._index(rec)
+        keep = max(0, min(self.loop_candidates_now, self.params.loop_candidates))
+        self.loops_shed += max(0, len(candidates) - keep)
+        candidates = candidates[:keep]  # best scores first
         for cand_key, score in candidates:
             cand = self.edges[cand_key[0]].fragments[cand_key[1]]
             res = verify_candidate(
@@ -521,6 +529,7 @@ class CloudFusion:
             "registration_attempts": len(self.joins),
             "loop_closures": {
                 "candidates": len(self.loops),
+                "shed": self.loops_shed,
                 "verified": sum(1 for lc in self.loops if lc["verified"]),
                 "accepted": sum(1 for lc in self.loops if lc["accepted"] is True),
                 "rejected": sum(1 for lc in self.loops if lc["verified"] and lc["accepted"] is False),

@@ -197,6 +197,27 @@ def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) 
     return T[0] if single else T
 
 
+def _residuals_sq(T: np.ndarray, pts_b: np.ndarray, pts_a: np.ndarray) -> np.ndarray:
+    """(h,M) squared distances |R_h·b_m + t_h − a_m|² for h rigid hypotheses, as one GEMM.
+
+    Why: moving every point under every hypothesis materialises an (h,M,3) array; with 2000
+    hypotheses and a few hundred matches that took 0.4 s per loop candidate (einsum) and was
+    most of the cloud's time under load. Expanded, the distance is
+    |b|² + |a|² + |t|² + 2(Rᵀt)·b − 2t·a − 2 vec(R)·vec(a bᵀ): one (h,15)×(15,M) product.
+    """
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    a = np.asarray(pts_a, np.float64)
+    b = np.asarray(pts_b, np.float64)
+    coef = np.concatenate(
+        [2.0 * np.einsum("hji,hj->hi", R, t), -2.0 * t, -2.0 * R.reshape(len(T), 9)], axis=1
+    )
+    feats = np.concatenate([b, a, (a[:, :, None] * b[:, None, :]).reshape(len(a), 9)], axis=1)
+    err2 = coef @ feats.T
+    err2 += (np.sum(a * a, axis=1) + np.sum(b * b, axis=1))[None, :]
+    err2 += np.sum(t * t, axis=1)[:, None]
+    return err2
+
+
 def ransac_rigid(
     pts_b: np.ndarray,
     pts_a: np.ndarray,
@@ -228,9 +249,7 @@ def ransac_rigid(
     if len(idx) == 0:
         return np.eye(4), np.zeros(M, bool)
     T = kabsch(pts_b[idx], pts_a[idx])  # (h,4,4)
-    moved = np.einsum("hij,mj->hmi", T[:, :3, :3], pts_b) + T[:, None, :3, 3]
-    err = np.linalg.norm(moved - pts_a[None], axis=2)
-    inl = err < inlier_distance_m
+    inl = _residuals_sq(T, pts_b, pts_a) < inlier_distance_m**2
     counts = inl.sum(axis=1)
     best = int(np.argmax(counts))
     T_best, mask = T[best], inl[best]

@@ -335,15 +335,27 @@ class CloudNode(Node):
         self.every(self.settings.telemetry_interval_s, self._telemetry)
         worker = threading.Thread(target=self._offload_loop, daemon=True, name="cloud-offload")
         worker.start()
+        cs = self.settings.cloud
+        last_join_t = time.time()
         while not self.stop.is_set():
             try:
                 frag, t_recv = self.inbox.get(timeout=0.2)
+                # Load shedding: under a backlog verify fewer loop candidates per fragment, so
+                # the cloud keeps up with the edges instead of falling further behind.
+                backlog = self.inbox.qsize()
+                self.fusion.loop_candidates_now = (
+                    cs.params.loop_candidates if backlog <= cs.shed_inbox_depth else cs.shed_loop_candidates
+                )
                 self._fuse(frag, t_recv)
                 continue_draining = not self.inbox.empty()
             except queue.Empty:
                 continue_draining = False
-            if not continue_draining:
+            # Register, optimise and mesh when the inbox runs empty, or when they are due while
+            # a backlog lasts (a mesh only when idle never came under sustained load).
+            due = time.time() - last_join_t >= interval
+            if not continue_draining or due:
                 self._join()
+                last_join_t = time.time()
                 if self._dirty and time.time() - self._last_mesh_t >= interval:
                     self._build_mesh()
             with self._lock:

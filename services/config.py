@@ -124,6 +124,13 @@ class CloudSection(BaseModel):
     store_path: Path = Path("cloud-store/fragments.sqlite")
     output_dir: Path = Path("cloud-out")
     mesh_interval_s: float = Field(2.0, ge=0)
+    shed_inbox_depth: int = Field(
+        4,
+        ge=0,
+        description="load shedding: while more fragments than this wait, verify only "
+        "shed_loop_candidates loop candidates per fragment (counted in loop_closures.shed)",
+    )
+    shed_loop_candidates: int = Field(1, ge=0, le=20)
     profile: str = Field("bench-host", description="device profile; cloud-gpu-server for a real cloud")
     params: CloudParams = Field(default_factory=CloudParams)
     refine: RefineSection = Field(default_factory=RefineSection)

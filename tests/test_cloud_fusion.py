@@ -67,6 +67,20 @@ def test_loop_closure_repairs_drift(two_laps) -> None:
     assert ate_with < 0.05
 
 
+def test_load_shedding_verifies_fewer_loop_candidates_and_counts_the_rest(two_laps) -> None:
+    """With ``loop_candidates_now`` lowered (a deep inbox) fewer candidates are verified."""
+    frags, _, _ = two_laps
+    full, shed = CloudFusion(), CloudFusion()
+    shed.loop_candidates_now = 0
+    for f in frags:
+        full.add_fragment(f)
+        shed.add_fragment(f)
+    fs, ss = full.stats()["loop_closures"], shed.stats()["loop_closures"]
+    assert fs["shed"] == 0 and fs["candidates"] > 0, fs
+    assert ss["candidates"] == 0 and ss["shed"] >= fs["candidates"], ss
+    assert shed.fragments_fused_world == full.fragments_fused_world == len(frags)
+
+
 def test_two_edges_join_with_no_prior(two_laps) -> None:
     """Each lap as its own edge, the second in a frame of its own: registration joins them."""
     frags, ts_gt, G = two_laps

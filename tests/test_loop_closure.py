@@ -18,6 +18,7 @@ from cloud_node.loop_closure import (
     FragmentKeypoints,
     LoopClosureError,
     LoopParams,
+    _residuals_sq,
     degeneracy_ratio,
     fragment_point_cloud,
     kabsch,
@@ -202,6 +203,18 @@ def test_ransac_recovers_transform_among_outliers():
     truth[outliers] = False
     assert (mask == truth).mean() > 0.95
     np.testing.assert_allclose(kabsch(pb[truth], pb[truth] @ T[:3, :3].T + T[:3, 3]), T, atol=1e-9)
+
+
+def test_ransac_scores_every_hypothesis_like_moving_the_points():
+    """The one-GEMM residuals equal moving every point under every hypothesis."""
+    rng = np.random.default_rng(5)
+    pb, pa = rng.uniform(-3, 3, (70, 3)), rng.uniform(-3, 3, (70, 3))
+    T = np.tile(np.eye(4), (40, 1, 1))
+    T[:, :3, :3] = so3_exp(rng.normal(size=(40, 3)))
+    T[:, :3, 3] = rng.normal(size=(40, 3))
+    moved = np.stack([pb @ t[:3, :3].T + t[:3, 3] for t in T])
+    direct = np.sum((moved - pa[None]) ** 2, axis=2)
+    np.testing.assert_allclose(_residuals_sq(T, pb, pa), direct, atol=1e-9)
 
 
 def test_descriptor_matching_ratio_and_mutual():
