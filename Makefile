@@ -35,10 +35,9 @@ test-deps:
 	  { $(SUDO) apt-get update -qq && $(SUDO) env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }; }
 
 test: venv test-deps
-	$(BIN)/python -m pytest -m "not overload" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
-# 8 edges in real time for 5 minutes against one cloud (about 7 minutes). Not part of `make test`
-# yet: the cloud stops keeping up with eight joined edges (see the overload row in README.md).
+# 8 edges in real time for 5 minutes against one cloud (about 8 minutes; also part of `make test`).
 test-overload: venv
 	$(BIN)/python -m pytest tests/test_overload.py -m overload -s $(PYTEST_ARGS)
 

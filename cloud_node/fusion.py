@@ -25,7 +25,7 @@ from pydantic import BaseModel, Field
 from cloud_node.global_model import GlobalTSDF
 from cloud_node.loop_closure import FragmentKeypoints, LoopParams, fragment_point_cloud, verify_candidate
 from cloud_node.place_recognition import PlaceIndex, PlaceParams
-from cloud_node.posegraph import PoseGraph, PoseGraphParams
+from cloud_node.posegraph import PoseGraph, PoseGraphParams, so3_exp, so3_log
 from cloud_node.registration import (
     RegistrationParams,
     RegistrationResult,
@@ -63,6 +63,16 @@ class CloudParams(BaseModel):
         description="retry registering an unjoined edge once its map plus the world's grew by this "
         "fraction (in fragments) since the last try; always once more when every edge is complete",
     )
+    # The pose graph corrects fragments as rigid bodies, so a fragment's frames keep the drift
+    # its edge accumulated inside it, and the trajectory jumps where the next fragment starts.
+    # Blending each frame's correction from its fragment's to the next fragment's (by frame
+    # position) removes that step. Off by default: on 7-Scenes split over two edges
+    # (bench/cloud_offline.py) it lowers ATE 4.17 -> 3.95 cm (1.78 -> 1.00 cm with fragments at
+    # ground-truth anchors), but the mesh stays fused with rigid fragments, and the ATE alignment
+    # that services.evaluate applies to the mesh then fits it worse: F-score 0.843 -> 0.817.
+    trajectory_interpolation: bool = Field(
+        False, description="blend pose-graph corrections between consecutive fragments per frame"
+    )
     refuse_translation_m: float = Field(0.01, gt=0, description="re-fuse a fragment that moved more")
     refuse_rotation_deg: float = Field(0.5, gt=0)
     loop: LoopParams = Field(default_factory=LoopParams)
@@ -82,7 +92,8 @@ class FragmentRecord:
     received_unix_s: float
     keypoints: FragmentKeypoints | None = None
     fused_unix_s: float | None = None
-    T_world_frag: np.ndarray | None = None  # where it is fused in the world (after optimisation)
+    T_world_frag: np.ndarray | None = None  # its pose in the world (after optimisation)
+    T_fused: np.ndarray | None = None  # the pose its blocks are in the world TSDF with
 
 
 @dataclass
@@ -140,6 +151,10 @@ class CloudFusion:
         # time per fragment); the candidates not verified are counted in ``loops_shed``.
         self.loop_candidates_now: int = self.params.loop_candidates
         self.loops_shed = 0
+        # Fragments whose optimised pose moved away from the pose they are fused with, waiting to
+        # be re-fused (key -> how far they moved); see refuse_pending.
+        self._refuse_pending: dict[tuple[str, int], float] = {}
+        self.rebuilds = 0  # whole-world re-fusions (refuse_pending with no budget, most moved)
 
     # -- ingest ------------------------------------------------------------------------------
     def _new_grid(self) -> GlobalTSDF:
@@ -208,6 +223,7 @@ class CloudFusion:
         assert self.world is not None and em.T_world_edge is not None
         rec.T_world_frag = self._initial_pose(em, rec)
         self.world.fuse(rec.blocks, rec.T_world_frag)
+        rec.T_fused = rec.T_world_frag.copy()
         rec.fused_unix_s = time.time()
         self.fragments_fused_world += 1
         if self.params.loop_closure:
@@ -361,8 +377,15 @@ class CloudFusion:
             self._pcd[key] = fragment_point_cloud(rec.blocks)
         return self._pcd[key]
 
-    def optimise(self) -> dict | None:
-        """Optimise the pose graph if a loop closed since the last time; re-fuse what moved."""
+    def optimise(self, refuse_budget_s: float | None = None) -> dict | None:
+        """Optimise the pose graph if a loop closed since the last time; re-fuse what moved.
+
+        Re-fusing a fragment costs two fusions (out at its old pose, in at its new one); after
+        a loop that bends a large map it can be most of the map, tens of seconds on a busy
+        machine. With ``refuse_budget_s`` the largest moves are re-fused first until the budget
+        is spent and the rest wait for :meth:`refuse_pending` (the trajectory has the optimised
+        poses at once; the TSDF catches up).
+        """
         if not self._pending_loops or self.world is None:
             return None
         self._pending_loops = 0
@@ -374,22 +397,14 @@ class CloudFusion:
         for lid in res.rejected_loops:
             if lid in self._loop_ids:
                 self.loops[self._loop_ids[lid]]["accepted"] = False
-        moved = 0
-        t0 = time.perf_counter()
         for (edge_id, seq), T_new in res.poses.items():
             rec = self.edges[edge_id].fragments[seq]
-            assert rec.T_world_frag is not None
-            d = np.linalg.inv(rec.T_world_frag) @ T_new
-            ang = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
-            if (
-                np.linalg.norm(d[:3, 3]) > self.params.refuse_translation_m
-                or ang > self.params.refuse_rotation_deg
-            ):
-                self.world.fuse(rec.blocks, rec.T_world_frag, sign=-1.0)
-                self.world.fuse(rec.blocks, T_new)
-                moved += 1
             rec.T_world_frag = T_new
-        self.refused += moved
+            move = self._moved(rec)
+            if move is not None:
+                self._refuse_pending[(edge_id, seq)] = move
+        t0 = time.perf_counter()
+        moved = self.refuse_pending(refuse_budget_s)
         info = {
             "nodes": len(res.poses),
             "loops_accepted": len(res.accepted_loops),
@@ -397,10 +412,66 @@ class CloudFusion:
             "seconds": res.seconds,
             "refused_fragments": moved,
             "refuse_seconds": time.perf_counter() - t0,
+            "refuse_deferred": len(self._refuse_pending),
         }
         self.optimisations.append(info)
         log.info("pose graph optimised: %s", info)
         return info
+
+    def _moved(self, rec: FragmentRecord) -> float | None:
+        """How far ``rec``'s pose is from the pose it is fused with (m + rad), if past the
+        re-fuse thresholds; None if it need not be re-fused."""
+        if rec.T_fused is None or rec.T_world_frag is None:
+            return None
+        d = np.linalg.inv(rec.T_fused) @ rec.T_world_frag
+        ang = float(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+        dist = float(np.linalg.norm(d[:3, 3]))
+        if dist > self.params.refuse_translation_m or np.degrees(ang) > self.params.refuse_rotation_deg:
+            return dist + ang
+        return None
+
+    def refuse_pending(self, budget_s: float | None = None) -> int:
+        """Re-fuse waiting fragments at their optimised poses, largest move first, until
+        ``budget_s`` is spent (None: all). Returns how many were re-fused."""
+        if not self._refuse_pending or self.world is None:
+            return 0
+        world = [
+            r for e in self.edges.values() if e.joined for r in e.fragments.values() if r.T_fused is not None
+        ]
+        if budget_s is None and len(self._refuse_pending) > 0.5 * len(world):
+            # Most of the map moved (a long overload with few loops verified): fusing every
+            # fragment once at its optimised pose costs half of taking each out and back in.
+            self.world.clear()
+            for rec in world:
+                assert rec.T_world_frag is not None
+                self.world.fuse(rec.blocks, rec.T_world_frag)
+                rec.T_fused = rec.T_world_frag.copy()
+            done = len(self._refuse_pending)
+            self._refuse_pending.clear()
+            self.refused += done
+            self.rebuilds += 1
+            return done
+        t0 = time.perf_counter()
+        done = 0
+        for key in sorted(self._refuse_pending, key=self._refuse_pending.__getitem__, reverse=True):
+            if budget_s is not None and done and time.perf_counter() - t0 >= budget_s:
+                break
+            del self._refuse_pending[key]
+            rec = self.edges[key[0]].fragments[key[1]]
+            if self._moved(rec) is None:  # moved back since
+                continue
+            assert rec.T_fused is not None and rec.T_world_frag is not None
+            self.world.fuse(rec.blocks, rec.T_fused, sign=-1.0)
+            self.world.fuse(rec.blocks, rec.T_world_frag)
+            rec.T_fused = rec.T_world_frag.copy()
+            done += 1
+        self.refused += done
+        return done
+
+    @property
+    def refuse_backlog(self) -> int:
+        """Fragments waiting to be re-fused at their optimised poses."""
+        return len(self._refuse_pending)
 
     # -- joining edges -----------------------------------------------------------------------
     def world_fragment_count(self) -> int:
@@ -496,21 +567,32 @@ class CloudFusion:
         return self.mesh()
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
-        """Every frame of every joined edge: timestamps, ``T_world_cam``, edge ids (time order)."""
+        """Every frame of every joined edge: timestamps, ``T_world_cam``, edge ids (time order).
+
+        With ``trajectory_interpolation`` a frame's pose blends its fragment's correction with
+        the next fragment's (see :func:`interpolate_corrections`); the mesh is unaffected.
+        """
         ts: list[float] = []
         poses: list[np.ndarray] = []
         ids: list[str] = []
         for em in self.edges.values():
             if not em.joined:
                 continue
+            assert em.T_world_edge is not None
             for rec in em.fragments.values():
                 T_world_frag = (
                     rec.T_world_frag if rec.T_world_frag is not None else em.T_world_edge @ rec.T_edge_frag
                 )
-                for t, T in zip(rec.timestamps_s, rec.T_frag_cam, strict=True):
-                    ts.append(float(t))
-                    poses.append(T_world_frag @ T)
-                    ids.append(em.edge_id)
+                nxt = em.fragments.get(rec.seq + 1) if self.params.trajectory_interpolation else None
+                if nxt is not None and nxt.T_world_frag is not None:
+                    T_cams = interpolate_corrections(
+                        T_world_frag, rec.T_edge_frag, rec.T_frag_cam, nxt.T_world_frag, nxt.T_edge_frag
+                    )
+                else:
+                    T_cams = T_world_frag @ rec.T_frag_cam
+                ts.extend(float(t) for t in rec.timestamps_s)
+                poses.extend(T_cams)
+                ids.extend([em.edge_id] * len(rec.timestamps_s))
         if not ts:
             return np.zeros(0), np.zeros((0, 4, 4)), []
         order = np.argsort(ts, kind="stable")
@@ -540,6 +622,8 @@ class CloudFusion:
                 "count": len(self.optimisations),
                 "seconds_total": float(sum(o["seconds"] for o in self.optimisations)),
                 "refused_fragments": self.refused,
+                "refuse_backlog": len(self._refuse_pending),
+                "rebuilds": self.rebuilds,
                 "last": self.optimisations[-1] if self.optimisations else None,
             },
             "edges": {
@@ -557,3 +641,36 @@ class CloudFusion:
                 for e in self.edges.values()
             },
         }
+
+
+def interpolate_corrections(
+    T_world_frag: np.ndarray,
+    T_edge_frag: np.ndarray,
+    T_frag_cam: np.ndarray,
+    T_world_next: np.ndarray,
+    T_edge_next: np.ndarray,
+) -> np.ndarray:
+    """``T_world_cam`` of a fragment's frames, blending its correction into the next fragment's.
+
+    Why: the edge chained its frames continuously (``T_edge_cam = T_edge_frag · T_frag_cam``),
+    and the pose graph moved this fragment by ``C = T_world_frag · T_edge_frag⁻¹`` and the next
+    one by ``C' = T_world_next · T_edge_next⁻¹``. The next fragment's anchor is the frame after
+    this fragment's last, so frame i of n is a fraction ``u = i / n`` of the way there: its pose
+    goes from ``A = C · T_edge_cam`` (u = 0, the fragment's rigid placement) towards
+    ``B = C' · T_edge_cam`` along the geodesic ``A · exp(u · log(A⁻¹ B))``, taken about the
+    camera itself so that a rotation does not swing it around a far-away origin.
+    ``T_frag_cam``: (n, 4, 4); returns (n, 4, 4).
+    """
+    T_frag_cam = np.asarray(T_frag_cam, np.float64)
+    n = len(T_frag_cam)
+    A = T_world_frag @ T_frag_cam  # (n,4,4)
+    B = (T_world_next @ invert_rigid(T_edge_next) @ T_edge_frag) @ T_frag_cam
+    R_A = A[:, :3, :3]
+    R_AT = np.transpose(R_A, (0, 2, 1))
+    dR = R_AT @ B[:, :3, :3]
+    dt = np.einsum("nij,nj->ni", R_AT, B[:, :3, 3] - A[:, :3, 3])
+    u = (np.arange(n, dtype=np.float64) / max(n, 1))[:, None]
+    M = np.tile(np.eye(4), (n, 1, 1))
+    M[:, :3, :3] = so3_exp(u * so3_log(dR))
+    M[:, :3, 3] = u * dt
+    return A @ M

@@ -45,6 +45,14 @@ class FragmentStore:
             ).fetchone()
         return row is not None
 
+    def get(self, edge_id: str, seq: int) -> bytes | None:
+        """The stored payload of ``(edge_id, seq)``, or None."""
+        with self._lock:
+            row = self._db.execute(
+                "SELECT payload FROM fragments WHERE edge_id=? AND seq=?", (edge_id, int(seq))
+            ).fetchone()
+        return None if row is None else bytes(row[0])
+
     def count(self) -> int:
         with self._lock:
             return int(self._db.execute("SELECT COUNT(*) FROM fragments").fetchone()[0])

@@ -7,6 +7,7 @@ is lost and a re-sent duplicate is acknowledged again but fused once.
 
 from __future__ import annotations
 
+import collections
 import os
 import queue
 import threading
@@ -55,7 +56,14 @@ class CloudNode(Node):
         self.fusion = CloudFusion(cs.params)
         self.store = FragmentStore(cs.store_path)
         self.out_dir = Path(cs.output_dir)
+        # Fragments are acknowledged once stored; fusing them is the main thread's work. The
+        # inbox holds at most 64 decoded fragments in memory; past that, stored fragments wait
+        # as keys in the backlog and are read back from the store when the inbox has room, so
+        # a slow map never holds back an ack (the store is the queue; memory stays bounded).
         self.inbox: queue.Queue[tuple[Fragment, float]] = queue.Queue(maxsize=64)
+        self._backlog: collections.deque[tuple[str, int, float]] = collections.deque()
+        self.backlog_peak = 0
+        self.fragments_backlogged = 0
         self.rejected = 0
         self.duplicates = 0
         self.last_reject_reason = ""
@@ -147,9 +155,46 @@ class CloudNode(Node):
         ack = Ack(edge_id=edge_id, seq=seq, status="stored" if new else "duplicate")
         self.session.put(self.keys.ack(edge_id), encode(ack), congestion_control=BLOCK)
         if new:
-            self.inbox.put((frag, t_recv))  # blocks when full: back-pressure to the link
+            self._enqueue(frag, t_recv)
         else:
             self.duplicates += 1
+
+    def _enqueue(self, frag: Fragment, t_recv: float) -> None:
+        """A stored fragment for the main thread: in memory if the inbox has room (and nothing
+        waits before it), else as a key in the backlog, read back from the store later."""
+        with self._lock:
+            if not self._backlog:
+                try:
+                    self.inbox.put_nowait((frag, t_recv))
+                    return
+                except queue.Full:
+                    pass
+            self._backlog.append((frag.edge_id, frag.seq, t_recv))
+            self.fragments_backlogged += 1
+            self.backlog_peak = max(self.backlog_peak, len(self._backlog))
+
+    def _refill(self) -> None:
+        """Main thread: move backlogged fragments from the store into the inbox while it has room."""
+        while True:
+            with self._lock:
+                if not self._backlog or self.inbox.full():
+                    return
+                edge_id, seq, t_recv = self._backlog.popleft()
+                payload = self.store.get(edge_id, seq)
+                if payload is None:  # cannot happen: it was stored before it was queued
+                    self.log.error("backlogged fragment %s/%d is not in the store", edge_id, seq)
+                    continue
+                try:
+                    frag = decode(payload, Fragment, limits=self.limits)
+                except ProtoError as e:
+                    self.log.error("backlogged fragment %s/%d unreadable: %s", edge_id, seq, e)
+                    continue
+                self.inbox.put_nowait((frag, t_recv))  # under the lock: no ingest can fill it now
+
+    def backlog(self) -> int:
+        """Fragments stored and acknowledged but not yet fused (in memory or in the store)."""
+        with self._lock:
+            return self.inbox.qsize() + len(self._backlog)
 
     # -- offloaded frames ---------------------------------------------------------------------
     def _on_frames(self, sample: zenoh.Sample) -> None:
@@ -174,7 +219,7 @@ class CloudNode(Node):
         a received one (the offload worker thread never touches the map)."""
         payload = encode(frag, limits=self.limits)
         if self.store.put(frag.edge_id, frag.seq, payload):
-            self.inbox.put((frag, time.time()))  # blocks when full: the main thread drains it
+            self._enqueue(frag, time.time())
 
     def _held_next_seq(self, edge_id: str) -> int | None:
         """Resume after the fragments held for ``edge_id`` (an offload session unknown here)."""
@@ -213,7 +258,7 @@ class CloudNode(Node):
             profile=self.profile,
             unix_s=time.time(),
             cpu_load=min(64.0, cpu_load()),
-            queue_depth=self.inbox.qsize() + self.frames_inbox.qsize(),
+            queue_depth=self.backlog() + self.frames_inbox.qsize(),
             frames_behind=0,
             exec_ms={"fragment": float(np.mean(self.fusion.fuse_ms[-20:])) if self.fusion.fuse_ms else 0.0}
             | ({"frame": float(np.mean(self.offload_msg_ms[-30:]))} if self.offload_msg_ms else {}),
@@ -252,7 +297,7 @@ class CloudNode(Node):
         t0 = time.perf_counter()
         joined = self.fusion.try_join()
         try:
-            optimised = self.fusion.optimise()
+            optimised = self.fusion.optimise(refuse_budget_s=self.settings.cloud.refuse_budget_s)
         except Exception:  # the map stays as it was; the service carries on
             self.log.exception("pose-graph optimisation failed")
             optimised = None
@@ -338,16 +383,20 @@ class CloudNode(Node):
         cs = self.settings.cloud
         last_join_t = time.time()
         while not self.stop.is_set():
+            self._refill()
             try:
                 frag, t_recv = self.inbox.get(timeout=0.2)
                 # Load shedding: under a backlog verify fewer loop candidates per fragment, so
                 # the cloud keeps up with the edges instead of falling further behind.
-                backlog = self.inbox.qsize()
-                self.fusion.loop_candidates_now = (
-                    cs.params.loop_candidates if backlog <= cs.shed_inbox_depth else cs.shed_loop_candidates
-                )
+                backlog = self.backlog()
+                if backlog > cs.shed_all_depth:
+                    self.fusion.loop_candidates_now = 0
+                elif backlog > cs.shed_inbox_depth:
+                    self.fusion.loop_candidates_now = cs.shed_loop_candidates
+                else:
+                    self.fusion.loop_candidates_now = cs.params.loop_candidates
                 self._fuse(frag, t_recv)
-                continue_draining = not self.inbox.empty()
+                continue_draining = self.backlog() > 0
             except queue.Empty:
                 continue_draining = False
             # Register, optimise and mesh when the inbox runs empty, or when they are due while
@@ -356,15 +405,22 @@ class CloudNode(Node):
             if not continue_draining or due:
                 self._join()
                 last_join_t = time.time()
+                if not continue_draining and self.fusion.refuse_backlog:
+                    t0 = time.perf_counter()
+                    if self.fusion.refuse_pending(cs.refuse_budget_s):
+                        self._dirty = True
+                    self.busy_s += time.perf_counter() - t0
                 if self._dirty and time.time() - self._last_mesh_t >= interval:
                     self._build_mesh()
             with self._lock:
                 fin, self._finalize = self._finalize, []
             self._fusion_stats = self.fusion.stats() | {"all_complete": self.fusion.all_complete()}
             if fin:
-                while not self.inbox.empty():
+                while self.backlog():
+                    self._refill()
                     self._fuse(*self.inbox.get())
                 self._join()
+                self.fusion.refuse_pending(None)  # the final model has every fragment where it belongs
                 self._build_mesh()
                 self._fusion_stats = self.fusion.stats() | {"all_complete": self.fusion.all_complete()}
                 for q in fin:
@@ -397,6 +453,9 @@ class CloudNode(Node):
             "offload_busy_s": self.workers.busy_s,
             "last_reject_reason": self.last_reject_reason,
             "inbox": self.inbox.qsize(),
+            "backlog": self.backlog(),
+            "backlog_peak": self.backlog_peak,
+            "fragments_backlogged": self.fragments_backlogged,
             "mesh": self.mesh_info,
             "output_dir": str(self.out_dir),
             "busy_s": busy,

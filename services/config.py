@@ -131,6 +131,18 @@ class CloudSection(BaseModel):
         "shed_loop_candidates loop candidates per fragment (counted in loop_closures.shed)",
     )
     shed_loop_candidates: int = Field(1, ge=0, le=20)
+    shed_all_depth: int = Field(
+        16,
+        ge=0,
+        description="while more fragments than this wait, verify no loop candidates at all "
+        "(odometry and fusion only; counted in loop_closures.shed)",
+    )
+    refuse_budget_s: float = Field(
+        1.0,
+        gt=0,
+        description="seconds of re-fusing moved fragments (after a pose-graph optimisation) per "
+        "turn of the cloud's loop; the largest moves first, the rest in later turns",
+    )
     profile: str = Field("bench-host", description="device profile; cloud-gpu-server for a real cloud")
     params: CloudParams = Field(default_factory=CloudParams)
     refine: RefineSection = Field(default_factory=RefineSection)

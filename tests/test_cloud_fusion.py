@@ -81,6 +81,30 @@ def test_load_shedding_verifies_fewer_loop_candidates_and_counts_the_rest(two_la
     assert shed.fragments_fused_world == full.fragments_fused_world == len(frags)
 
 
+def test_refusing_within_a_budget_defers_the_rest_and_catches_up(two_laps) -> None:
+    """A tiny re-fuse budget leaves moved fragments waiting; draining them gives the same map."""
+    frags, _, _ = two_laps
+    bad = _drifted(frags, 0.6)
+    now = _run(bad, loop_closure=True)
+    later = CloudFusion(CloudParams(loop_closure=True))
+    deferred = 0
+    for f in bad:
+        later.add_fragment(f)
+        later.try_join()
+        info = later.optimise(refuse_budget_s=1e-9)
+        if info is not None:
+            assert info["refused_fragments"] <= 1, info
+            deferred = max(deferred, info["refuse_deferred"])
+    assert deferred > 0 and later.refuse_backlog > 0
+    rebuilt = later.refuse_backlog > 0.5 * later.world_fragment_count()
+    later.refuse_pending(None)
+    assert later.refuse_backlog == 0
+    assert later.rebuilds == int(rebuilt)
+    np.testing.assert_allclose(later.trajectory()[1], now.trajectory()[1], atol=1e-9)
+    n_now, n_later = len(now.mesh().vertices), len(later.mesh().vertices)
+    assert abs(n_later - n_now) <= 0.02 * n_now, (n_later, n_now)
+
+
 def test_two_edges_join_with_no_prior(two_laps) -> None:
     """Each lap as its own edge, the second in a frame of its own: registration joins them."""
     frags, ts_gt, G = two_laps
@@ -148,3 +172,61 @@ def test_join_retries_back_off_geometrically() -> None:
     assert cf._should_try(em, (2, 3), complete=True)  # every edge complete: one more try
     em.final_attempted = True
     assert not cf._should_try(em, (2, 3), complete=True)
+
+
+def _chain_fragments(n_frag: int, n: int, drift_scale: float, drift_yaw_deg: float, yaw_deg: float = 1.0):
+    """GT poses along x (1 cm a frame, turning ``yaw_deg`` a frame) and an edge chain that over-steps
+    by ``drift_scale`` and over-turns by ``drift_yaw_deg`` a frame, cut into ``n``-frame fragments."""
+    gt, chain = [np.eye(4)], [np.eye(4)]
+    for _ in range(n_frag * n - 1):
+        step = _rot_z(yaw_deg)
+        step[0, 3] = 0.01
+        bad = _rot_z(yaw_deg + drift_yaw_deg)
+        bad[0, 3] = 0.01 * (1.0 + drift_scale)
+        gt.append(gt[-1] @ step)
+        chain.append(chain[-1] @ bad)
+    frags = []
+    for k in range(n_frag):
+        T_edge_frag = chain[k * n]
+        T_frag_cam = np.stack([np.linalg.inv(T_edge_frag) @ chain[i] for i in range(k * n, (k + 1) * n)])
+        frags.append((T_edge_frag, T_frag_cam, gt[k * n]))  # the last: a perfect pose graph's answer
+    return np.stack(gt), frags
+
+
+def test_interpolated_trajectory_removes_drift_inside_fragments() -> None:
+    """Fragments placed at their true anchors still carry the edge's drift between anchors;
+    blending the corrections towards the next fragment's removes it (exactly for scale drift on
+    a straight path), and the last fragment of a stream, with no successor, stays rigid."""
+    from cloud_node.fusion import FragmentRecord, interpolate_corrections
+
+    n = 10
+    gt, frags = _chain_fragments(3, n, drift_scale=0.1, drift_yaw_deg=0.0, yaw_deg=0.0)
+    (Ta, Fa, Wa), (Tb, _, Wb) = frags[0], frags[1]
+    rigid = Wa @ Fa
+    blended = interpolate_corrections(Wa, Ta, Fa, Wb, Tb)
+    assert np.abs(rigid[:, :3, 3] - gt[:n, :3, 3]).max() > 0.005  # 9 frames × 1 mm of drift
+    np.testing.assert_allclose(blended[:, :3, 3], gt[:n, :3, 3], atol=1e-9)
+    np.testing.assert_allclose(blended[0], rigid[0], atol=1e-12)  # the anchor is not moved
+
+    gt, frags = _chain_fragments(3, n, drift_scale=0.05, drift_yaw_deg=0.2)
+    cf = CloudFusion(CloudParams(loop_closure=False, trajectory_interpolation=True))
+    em = cf.edges["e"] = EdgeMap("e", T_world_edge=np.eye(4))
+    for k, (T_edge_frag, T_frag_cam, T_world_frag) in enumerate(frags):
+        em.fragments[k] = FragmentRecord(
+            edge_id="e",
+            seq=k,
+            blocks=None,  # type: ignore[arg-type]  # trajectory() reads poses only
+            T_edge_frag=T_edge_frag,
+            frame_indices=np.arange(k * n, (k + 1) * n),
+            timestamps_s=np.arange(k * n, (k + 1) * n) / 30.0,
+            T_frag_cam=T_frag_cam,
+            received_unix_s=0.0,
+            T_world_frag=T_world_frag,
+        )
+    _, T_interp, _ = cf.trajectory()
+    cf.params.trajectory_interpolation = False
+    _, T_rigid, _ = cf.trajectory()
+    err_i = np.linalg.norm(T_interp[:, :3, 3] - gt[:, :3, 3], axis=1)
+    err_r = np.linalg.norm(T_rigid[:, :3, 3] - gt[:, :3, 3], axis=1)
+    assert err_i[: 2 * n].max() < 0.25 * err_r[: 2 * n].max(), (err_i.max(), err_r.max())
+    np.testing.assert_allclose(T_interp[2 * n :], T_rigid[2 * n :])  # no successor: rigid

@@ -20,6 +20,12 @@ fused twice, and no queue may grow without bound. Checked:
   and is empty at the end;
 - every camera frame is either processed (locally or offloaded) or dropped, and counted.
 
+What this test does not check, measured on the run that first passed (2026-12-13): the map. The
+edges, niced and overloaded, process about 860 of 3000 frames each, in bursts with gaps of up to
+4 s between processed frames (a fragment's close stalls the edge, which then skips to the newest
+frame); their raw odometry drifts 0.3-0.8 m over five laps, the cloud's loops bring the trajectory
+to an ATE of 7.9 cm, but the mesh has an F-score at 5 cm of only 0.23 against the room.
+
 The measured figures are printed (``pytest -s``) and written to ``overload.json`` in the test's
 tmp folder before the assertions, so a failing run still shows them.
 """
@@ -68,7 +74,8 @@ SAMPLE_INTERVAL_S = 2.0
 # its own CPUs). The edges run niced, so the cloud, router and scheduler take the CPU they need
 # first and the edges share what is left, dropping the frames they cannot keep up with.
 EDGE_NICE = 10
-DRAIN_S = 75.0  # after the last camera frame: the edges and the cloud must have caught up by then
+DRAIN_S = 75.0
+FINALIZE_S = 300.0  # after the last camera frame: the edges and the cloud must have caught up by then
 
 
 def _lapped(src: SyntheticSource, n_frames: int) -> Iterator[RGBDFrame]:
@@ -124,6 +131,9 @@ _CLOUD_KEYS = (
     "registration_attempts",
     "fragment_to_mesh_ms_p95",
     "inbox",
+    "backlog",
+    "backlog_peak",
+    "fragments_backlogged",
 )
 
 
@@ -239,6 +249,7 @@ def run_overload(scene: Path, work: Path, edges: list[str], stream_frames: int) 
                 and "cloud" in st
                 and st["cloud"].stats.get("all_complete")
                 and int(st["cloud"].stats.get("inbox", 1)) == 0
+                and int(st["cloud"].stats.get("backlog", 1)) == 0
             ):
                 break
             if time.time() > deadline:
@@ -260,7 +271,8 @@ def run_overload(scene: Path, work: Path, edges: list[str], stream_frames: int) 
             time.sleep(SAMPLE_INTERVAL_S)
         t_done = time.time()
         final: NodeStatus | None = None
-        for rep in session.get(keys.control("cloud", "finalize"), timeout=120):
+        # Finalize re-fuses every fragment whose optimised pose moved (after an overload, most).
+        for rep in session.get(keys.control("cloud", "finalize"), timeout=FINALIZE_S):
             if rep.ok is not None:
                 final = decode(rep.ok.payload.to_bytes(), NodeStatus)
         assert final is not None, "the cloud did not answer finalize"
@@ -283,10 +295,12 @@ def run_overload(scene: Path, work: Path, edges: list[str], stream_frames: int) 
             },
             "cloud": {k: cs.get(k) for k in _CLOUD_KEYS}
             | {
+                "loops": {k: v for k, v in cs.get("loop_closures", {}).items() if k != "pairs"},
+                "optimisations": {k: v for k, v in cs.get("optimisations", {}).items() if k != "last"},
                 "edges": {
                     e: {k: v.get(k) for k in ("fragments", "joined", "complete")}
                     for e, v in cs["edges"].items()
-                }
+                },
             },
             "peak_queue_depth": dict(sampler.peak_queue_depth),
             "peak_cloud_inbox": sampler.peak_cloud_inbox,
@@ -345,7 +359,7 @@ def check_overload(figures: dict[str, Any]) -> None:
     assert "cloud" in depth and figures["telemetry_samples"] > 0, "no cloud telemetry sampled"
     assert depth["cloud"] <= CLOUD_INBOX_BOUND + CLOUD_FRAMES_INBOX_BOUND, depth
     assert figures["peak_cloud_inbox"] <= CLOUD_INBOX_BOUND, figures["peak_cloud_inbox"]
-    assert cloud["inbox"] == 0
+    assert cloud["inbox"] == 0 and cloud["backlog"] == 0
     for e, pe in per_edge.items():
         assert pe["outbox_peak_memory_bytes"] <= OUTBOX_MEMORY_BYTES, (e, pe["outbox_peak_memory_bytes"])
         assert pe["fragments_unacked"] == 0, (e, pe)
