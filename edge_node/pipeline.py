@@ -340,6 +340,9 @@ class EdgePipeline:
         """Close the open fragment as the last of this edge's stream.
 
         ``frames_total`` is the stream's frame count when other nodes processed part of it.
+        Returns None when no fragment is open: a fragment needs at least one frame, so the end
+        of a stream can only be marked by the node that fuses its last frame (the edge service
+        always fuses the last frame itself for this reason; see ``has_open_fragment``).
         """
         if self._open is None:
             return None
@@ -350,6 +353,11 @@ class EdgePipeline:
         if self._open is None:
             return None
         return self._close(final=False)
+
+    @property
+    def has_open_fragment(self) -> bool:
+        """Whether a fragment is open (``finish``/``flush`` would return one)."""
+        return self._open is not None
 
     @property
     def next_seq(self) -> int:

@@ -231,6 +231,25 @@ class OffloadDone(Message):
     T_edge_cam_last: Annotated[np.ndarray, Array("float64", (4, 4))] | None = None
 
 
+class OffloadProgress(Message):
+    """A serving node's note that one fragment of an offload session was handed on.
+
+    ``fragment_seq`` holds exactly the session's packets with ``seq < packets_before`` that were
+    not in an earlier fragment, and ``T_edge_cam_last`` is the pose (origin edge's frame) of
+    packet ``packets_before − 1``: the point from which the origin resumes if this node goes
+    away.
+    """
+
+    schema_name: ClassVar[str] = "edgerecon.OffloadProgress"
+    schema_version: ClassVar[int] = 1
+
+    edge_id: Identifier
+    session: NonNegInt
+    fragment_seq: NonNegInt
+    packets_before: NonNegInt
+    T_edge_cam_last: Annotated[np.ndarray, Array("float64", (4, 4))]
+
+
 class Fragment(Message):
     """An edge's closed TSDF submap with the poses and features the cloud needs to place it.
 

@@ -32,6 +32,7 @@ when infeasible (the decision says so).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 from collections.abc import Iterable, Mapping, Sequence
@@ -68,9 +69,6 @@ PEER_PREFIX = "peer:"
 # Slack on "≤" comparisons of times and capacities, so that a value equal to the limit up to
 # floating-point rounding counts as meeting it.
 _REL_EPS = 1e-9
-# Added to the infeasibility of leaving an infeasible current placement within its dwell time
-# when no option keeps up: larger than any overload (capped at 1e6 periods).
-_DWELL_PENALTY = 2e6
 
 
 class PolicyError(ValueError):
@@ -227,6 +225,11 @@ class OptionCost:
     feasible: bool
     bottleneck_s: float
     reason: str
+    # False when the option's target lacks the spare frame rate (a capacity shortfall, not slowness).
+    capacity_ok: bool = True
+    # Seconds per frame it would deliver: the bottleneck, or one frame per 1/spare_fps when the
+    # target is short of capacity (inf when it has none spare). Compared when nothing keeps up.
+    effective_period_s: float = 0.0
 
 
 def placement_for(target: TargetObservation) -> str:
@@ -305,6 +308,8 @@ def evaluate_option(
         bottleneck, feasible, reason = _stage_check(
             {"local compute": t_exec, "fragment uplink": t_tx}, period_s, latency, max_latency_s
         )
+        capacity_ok = True
+        effective_s = bottleneck
         target_id = None
     else:
         if target is None:
@@ -340,7 +345,12 @@ def evaluate_option(
             latency,
             max_latency_s,
         )
-        if feasible and target.spare_fps < edge.fps_target * (1 - _REL_EPS):
+        capacity_ok = target.spare_fps >= edge.fps_target * (1 - _REL_EPS)
+        if capacity_ok:
+            effective_s = bottleneck
+        else:
+            effective_s = max(bottleneck, 1.0 / target.spare_fps) if target.spare_fps > 0 else math.inf
+        if feasible and not capacity_ok:
             feasible = False
             reason = f"target has {target.spare_fps:.3g} fps spare < {edge.fps_target:.3g} fps needed"
         target_id = target.target_id
@@ -357,6 +367,8 @@ def evaluate_option(
         feasible=feasible,
         bottleneck_s=bottleneck,
         reason=reason,
+        capacity_ok=capacity_ok,
+        effective_period_s=effective_s,
     )
 
 
@@ -576,27 +588,44 @@ def _candidates(options: Sequence[OptionCost], keys: Sequence[Key]) -> list[_Can
 
 
 def _no_offload_chains(
-    edges: Sequence[EdgeObservation], options: Sequence[Sequence[OptionCost]], chosen: list[int]
+    edges: Sequence[EdgeObservation],
+    options: Sequence[Sequence[OptionCost]],
+    chosen: list[int],
+    current: Sequence[int | None] | None = None,
 ) -> list[int]:
     """A peer that takes another edge's frames fuses its own frames itself.
 
     The per-edge options cannot see chains or cycles (A -> peer B while B -> peer A). Offloads
     are accepted in order of their saving against local; one that would offload a peer already
-    serving, or offload to an edge already offloading, falls back to local.
+    serving, or offload to an edge already offloading, falls back to local. With ``current``
+    (each edge's current option index, or None) edges that keep their placement are settled
+    first, and an edge whose new choice conflicts keeps its current one if that still fits:
+    a new offload must not push a serving peer, or an offloading edge, off its placement (that
+    was a source of flapping: the pushed edge's capacity as a peer then flips back).
     """
-    by_saving = sorted(range(len(edges)), key=lambda k: options[k][chosen[k]].cost - options[k][0].cost)
+    n = len(edges)
+    held = list(current) if current is not None else [None] * n
+
+    def moved(k: int) -> bool:
+        return held[k] is not None and held[k] != chosen[k]
+
+    order = sorted(range(n), key=lambda k: (moved(k), options[k][chosen[k]].cost - options[k][0].cost))
     offloading: set[str] = set()
     serving: set[str] = set()
-    for k in by_saving:
-        option = options[k][chosen[k]]
-        if option.placement == LOCAL:
-            continue
-        if edges[k].edge_id in serving or option.target_id in offloading:
-            chosen[k] = 0
-            continue
-        offloading.add(edges[k].edge_id)
-        if option.placement.startswith(PEER_PREFIX) and option.target_id is not None:
-            serving.add(option.target_id)
+    for k in order:
+        tries = [chosen[k]] + ([held[k]] if held[k] is not None else []) + [0]
+        for j in tries:
+            option = options[k][j]
+            if option.placement == LOCAL:
+                chosen[k] = j
+                break
+            if edges[k].edge_id in serving or option.target_id in offloading:
+                continue
+            chosen[k] = j
+            offloading.add(edges[k].edge_id)
+            if option.placement.startswith(PEER_PREFIX) and option.target_id is not None:
+                serving.add(option.target_id)
+            break
     return chosen
 
 
@@ -653,26 +682,52 @@ class Decision:
     dvfs: DvfsChoice | None
     changed: bool
     held_since_s: float
+    # Every option's modelled cost terms at this decision (for logs and explanations).
+    options: tuple[OptionCost, ...] = ()
 
 
 class Scheduler:
-    """Keeps the latest observations and decides placements with hysteresis.
+    """Keeps smoothed observations and decides placements that do not flap.
+
+    Why the extra machinery: on a shared, loaded host the measured execution times swing by
+    tens of percent from one telemetry sample to the next, and they depend on the placement
+    itself (the node that takes an edge's frames gets slower, the one it left gets faster). With
+    two options near a tie, a plain "cheaper by the hysteresis margin after the dwell time" rule
+    then flips an edge every few seconds. So:
+
+    * **Smoothing.** Every measured quantity (execution, encoding and per-frame times, link
+      rates, round trip, bytes per frame) is an exponentially weighted moving average with time
+      constant ``smoothing_tau_s`` (weight ``1 − exp(−Δt/τ)`` per sample), except that a sample
+      at least ``step_ratio`` times above or below the average replaces it at once: that is a
+      real change (a link falling from 100 to 2 Mbit/s), not noise.
+    * **Sustained advantage.** Past the dwell time, an edge leaves its placement for another
+      only when that one has been better for at least ``sustain_s`` without a break: cheaper by
+      more than ``hysteresis`` (relative), or (when nothing keeps up) with a bottleneck shorter
+      by more than ``hysteresis``. One that keeps up where the current no longer does (past the
+      band below, on smoothed data) is taken once the dwell time is over.
+    * **Hysteresis on the constraint.** The held placement counts as keeping up while its
+      bottleneck stays within ``(1 + hysteresis)`` frame periods (and its target has at least
+      ``(1 − hysteresis)`` of the frame rate spare); a new one must keep up outright.
+    * **Back-off.** The dwell time starts at ``min_dwell_s`` and doubles (up to ``max_dwell_s``)
+      each time an edge switches back to the placement it left less than ``flap_window_s`` (or
+      twice the dwell, if longer) ago; it halves for each such window a placement is then held.
+    * **Decisive changes skip all of that**, so that a real change is acted on at the first
+      decision after the telemetry that shows it: the current target vanished (stale or
+      removed), or the frame period the current placement delivers (its bottleneck, or
+      ``1/spare_fps`` when its target is short of capacity: infinite when it has none spare) is
+      more than ``decisive_factor`` frame periods while another keeps up, or more than
+      ``decisive_factor`` times another's when nothing keeps up.
 
     Observations older than ``stale_after_s`` (by their ``unix_s`` against ``now_s``) are
-    dropped at each :meth:`decide`. An edge keeps its current placement unless that became
-    infeasible (or its target vanished), which switches at once, or a new one is cheaper by more
-    than ``hysteresis`` (relative to the current cost) *and* the current one has been held for at
-    least ``min_dwell_s``. This runs inside the joint assignment: the current option's cost is
-    discounted by ``hysteresis`` and leaving it before the dwell time is ranked just below
-    feasibility, so capacity is still respected across edges.
-
-    With more than one fresh cloud target, the most recently heard one is used.
+    dropped at each :meth:`decide`. The gating is part of the joint assignment: a switch not yet
+    allowed ranks before feasibility and cost (so it is only taken when nothing else fits), the
+    current option's cost is discounted by ``hysteresis``, so capacity is still respected
+    across edges. With more than one fresh cloud target, the most recently heard one is used.
 
     When no option of an edge keeps up (a weak device on a slow link, a loaded host), the
     option closest to keeping up is taken (smallest bottleneck in frame periods; a target
-    without enough spare capacity counts as delivering its spare rate), held for the dwell
-    time and changed only past the hysteresis margin, instead of always falling back to
-    local. A peer that takes another edge's frames fuses its own frames locally (no chains or
+    without enough spare capacity counts as delivering its spare rate), subject to the same
+    gating. A peer that takes another edge's frames fuses its own frames locally (no chains or
     cycles of offloads).
     """
 
@@ -686,6 +741,12 @@ class Scheduler:
         max_latency_s: float | None = None,
         exact_max_edges: int = 8,
         exact_max_combinations: int = 1_000_000,
+        smoothing_tau_s: float = 4.0,
+        step_ratio: float = 3.0,
+        sustain_s: float = 2.0,
+        max_dwell_s: float = 32.0,
+        flap_window_s: float = 30.0,
+        decisive_factor: float = 2.0,
     ) -> None:
         _finite("stale_after_s", stale_after_s, strict=True)
         _finite("hysteresis", hysteresis)
@@ -694,6 +755,12 @@ class Scheduler:
         _finite("min_dwell_s", min_dwell_s)
         if max_latency_s is not None:
             _finite("max_latency_s", max_latency_s, strict=True)
+        _finite("smoothing_tau_s", smoothing_tau_s)
+        _finite("step_ratio", step_ratio, minimum=1.0, strict=True)
+        _finite("sustain_s", sustain_s)
+        _finite("max_dwell_s", max_dwell_s, minimum=min_dwell_s)
+        _finite("flap_window_s", flap_window_s)
+        _finite("decisive_factor", decisive_factor, minimum=1.0, strict=True)
         self.weights = weights or Weights()
         self.stale_after_s = float(stale_after_s)
         self.hysteresis = float(hysteresis)
@@ -701,28 +768,71 @@ class Scheduler:
         self.max_latency_s = max_latency_s
         self.exact_max_edges = exact_max_edges
         self.exact_max_combinations = exact_max_combinations
+        self.smoothing_tau_s = float(smoothing_tau_s)
+        self.step_ratio = float(step_ratio)
+        self.sustain_s = float(sustain_s)
+        self.max_dwell_s = float(max_dwell_s)
+        self.flap_window_s = float(flap_window_s)
+        self.decisive_factor = float(decisive_factor)
         self._edges: dict[str, EdgeObservation] = {}
         self._targets: dict[str, TargetObservation] = {}
         self._placement: dict[str, str] = {}
         self._held_since_s: dict[str, float] = {}
+        self._left: dict[str, tuple[str, float]] = {}  # placement last left, and when
+        self._dwell_s: dict[str, float] = {}  # the edge's current (backed-off) dwell time
+        self._better_since: dict[tuple[str, str], float] = {}
+        self.switches = 0
+        self.switch_backs = 0
+
+    # -- observations ------------------------------------------------------------------------
+    def _smooth(self, old: float, new: float, dt_s: float) -> float:
+        """One EWMA step from ``old`` towards ``new`` after ``dt_s``; a step change replaces it."""
+        if old <= 0 or new <= 0 or self.smoothing_tau_s == 0:
+            return new  # zero means "not measured": nothing to average with
+        ratio = new / old
+        if ratio >= self.step_ratio or ratio <= 1.0 / self.step_ratio:
+            return new
+        w = 1.0 - math.exp(-max(0.0, dt_s) / self.smoothing_tau_s)
+        return old + w * (new - old)
+
+    _EDGE_SMOOTHED = (
+        "t_exec_local_s",
+        "t_encode_s",
+        "frame_bytes_offload",
+        "fragment_bytes_per_frame",
+        "link_rate_bps",
+        "rtt_s",
+    )
+    _TARGET_SMOOTHED = ("t_exec_s_per_frame", "capacity_fps", "link_rate_bps")
 
     def update_edge(self, obs: EdgeObservation) -> bool:
-        """Store ``obs`` unless an observation of that edge at least as recent is held."""
+        """Store ``obs`` (its measurements smoothed into the held ones) unless an observation of
+        that edge more recent is held."""
         if not isinstance(obs, EdgeObservation):
             raise PolicyError(f"update_edge takes an EdgeObservation, got {type(obs).__name__}")
         held = self._edges.get(obs.edge_id)
         if held is not None and held.unix_s > obs.unix_s:
             return False
+        if held is not None:
+            dt = obs.unix_s - held.unix_s
+            changes = {f: self._smooth(getattr(held, f), getattr(obs, f), dt) for f in self._EDGE_SMOOTHED}
+            if obs.lan_rate_bps is not None and held.lan_rate_bps is not None:
+                changes["lan_rate_bps"] = self._smooth(held.lan_rate_bps, obs.lan_rate_bps, dt)
+            obs = dataclasses.replace(obs, **changes)
         self._edges[obs.edge_id] = obs
         return True
 
     def update_target(self, obs: TargetObservation) -> bool:
-        """Store ``obs`` unless an observation of that target at least as recent is held."""
+        """Store ``obs`` (smoothed like :meth:`update_edge`) unless a more recent one is held."""
         if not isinstance(obs, TargetObservation):
             raise PolicyError(f"update_target takes a TargetObservation, got {type(obs).__name__}")
         held = self._targets.get(obs.target_id)
         if held is not None and held.unix_s > obs.unix_s:
             return False
+        if held is not None and held.kind == obs.kind:
+            dt = obs.unix_s - held.unix_s
+            changes = {f: self._smooth(getattr(held, f), getattr(obs, f), dt) for f in self._TARGET_SMOOTHED}
+            obs = dataclasses.replace(obs, **changes)
         self._targets[obs.target_id] = obs
         return True
 
@@ -731,6 +841,10 @@ class Scheduler:
         self._edges.pop(edge_id, None)
         self._placement.pop(edge_id, None)
         self._held_since_s.pop(edge_id, None)
+        self._left.pop(edge_id, None)
+        self._dwell_s.pop(edge_id, None)
+        for key in [k for k in self._better_since if k[0] == edge_id]:
+            del self._better_since[key]
 
     def remove_target(self, target_id: str) -> None:
         """Forget a target; edges placed on it switch at the next decision."""
@@ -738,17 +852,21 @@ class Scheduler:
 
     @property
     def edges(self) -> dict[str, EdgeObservation]:
-        """The edge observations held now (a copy)."""
+        """The (smoothed) edge observations held now (a copy)."""
         return dict(self._edges)
 
     @property
     def targets(self) -> dict[str, TargetObservation]:
-        """The target observations held now (a copy)."""
+        """The (smoothed) target observations held now (a copy)."""
         return dict(self._targets)
 
     def current_placement(self, edge_id: str) -> str | None:
         """The placement last decided for ``edge_id``, if any."""
         return self._placement.get(edge_id)
+
+    def dwell_s(self, edge_id: str) -> float:
+        """The dwell time ``edge_id`` must now hold a placement for (grows with switch-backs)."""
+        return self._dwell_s.get(edge_id, self.min_dwell_s)
 
     def _drop_stale(self, now_s: float) -> None:
         oldest_s = now_s - self.stale_after_s
@@ -764,6 +882,7 @@ class Scheduler:
             clouds = [max(clouds, key=lambda t: (t.unix_s, t.target_id))]
         return clouds + peers
 
+    # -- deciding ----------------------------------------------------------------------------
     def decide(self, now_s: float) -> dict[str, Decision]:
         """Drop stale observations, then decide every held edge's placement at time ``now_s``."""
         _finite("now_s", now_s, minimum=-math.inf)
@@ -771,7 +890,8 @@ class Scheduler:
         targets = self._usable_targets()
         edges = sorted(self._edges.values(), key=lambda e: e.edge_id)
         options = [options_for(e, targets, self.weights, max_latency_s=self.max_latency_s) for e in edges]
-        cands = [self._candidates(e, opts, now_s) for e, opts in zip(edges, options, strict=True)]
+        gates = [self._gate(e, opts, now_s) for e, opts in zip(edges, options, strict=True)]
+        cands = [self._candidates(e, opts, gate) for e, opts, gate in zip(edges, options, gates, strict=True)]
         chosen = _solve(
             [e.fps_target for e in edges],
             cands,
@@ -779,45 +899,105 @@ class Scheduler:
             exact_max_edges=self.exact_max_edges,
             exact_max_combinations=self.exact_max_combinations,
         )
-        chosen = self._overloaded_offloads(edges, options, list(chosen), targets)
-        chosen = _no_offload_chains(edges, options, chosen)
+        chosen = self._overloaded_offloads(edges, options, list(chosen), targets, gates)
+        held = [
+            next((j for j, o in enumerate(opts) if o.placement == gate.current), None)
+            for opts, gate in zip(options, gates, strict=True)
+        ]
+        chosen = _no_offload_chains(edges, options, chosen, held)
         decisions: dict[str, Decision] = {}
-        for edge, opts, j in zip(edges, options, chosen, strict=True):
-            decisions[edge.edge_id] = self._decision(edge, opts, opts[j], now_s)
+        for edge, opts, j, gate in zip(edges, options, chosen, gates, strict=True):
+            decisions[edge.edge_id] = self._decision(edge, opts, opts[j], now_s, gate)
         return decisions
 
-    def _candidates(
-        self, edge: EdgeObservation, opts: Sequence[OptionCost], now_s: float
-    ) -> list[_Candidate]:
-        # Key per option: (infeasibility, leaves the current placement before min_dwell_s, cost
-        # with the current placement discounted by the hysteresis margin). Infeasibility is 0
-        # for an option that keeps up, else 1 + its bottleneck in frame periods: when nothing
-        # keeps up (a loaded machine, a weak device on a slow link) the option closest to
-        # keeping up is taken rather than always local. An offload that lacks target capacity
-        # is still refused by the capacity constraint.
+    def _holds_up(self, current: OptionCost, period_s: float) -> bool:
+        """The held placement still counts as keeping up: within the hysteresis band."""
+        if current.feasible:
+            return True
+        h = self.hysteresis
+        if current.effective_period_s > period_s * (1.0 + h) * (1 + _REL_EPS):
+            return False  # too slow, or its target has less than 1/(1 + h) of the rate spare
+        # The bottleneck is within the band; only a latency limit can still rule it out.
+        limit_s = self.max_latency_s
+        return limit_s is None or current.latency_s <= limit_s * (1.0 + h)
+
+    def _better(self, o: OptionCost, current: OptionCost, current_ok: bool) -> bool:
+        """``o`` beats the current option by more than the hysteresis margin."""
+        h = self.hysteresis
+        if o.feasible and not current_ok:
+            return True
+        if o.feasible and current_ok:
+            return o.cost < current.cost * (1.0 - h)
+        if not current_ok:
+            # Nothing keeps up: compare the frame periods they would deliver (a target short of
+            # capacity delivers only its spare rate).
+            return o.effective_period_s < current.effective_period_s * (1.0 - h)
+        return False
+
+    def _decisive(self, o: OptionCost, current: OptionCost, period_s: float) -> bool:
+        """A change too large to be noise: act on it at once, dwell and sustain aside."""
+        f = self.decisive_factor
+        current_s = current.effective_period_s
+        if o.feasible:
+            return current_s > f * period_s
+        return current_s > f * max(o.effective_period_s, period_s)
+
+    def _gate(self, edge: EdgeObservation, opts: Sequence[OptionCost], now_s: float) -> _Gate:
+        """Which options the edge may switch to now, and why the others are held back."""
+        current = self._current_option(edge.edge_id, opts)
+        if current is None:
+            return _Gate(None, True, frozenset(o.placement for o in opts), "")
         period_s = edge.frame_period_s
+        current_ok = self._holds_up(current, period_s)
+        held_s = now_s - self._held_since_s[edge.edge_id]
+        dwell_s = self.dwell_s(edge.edge_id)
+        allowed = {current.placement}
+        why = ""
+        for o in opts:
+            if o.placement == current.placement:
+                continue
+            key = (edge.edge_id, o.placement)
+            if not self._better(o, current, current_ok):
+                self._better_since.pop(key, None)
+                continue
+            since = self._better_since.setdefault(key, now_s)
+            if self._decisive(o, current, period_s):
+                allowed.add(o.placement)
+            elif held_s < dwell_s:
+                why = why or f"held {held_s:.3g} s < dwell {dwell_s:.3g} s"
+            elif o.feasible and not current_ok:
+                allowed.add(o.placement)  # smoothed, past the band: a real violation, no wait
+            elif now_s - since < self.sustain_s:
+                lasted_s = now_s - since
+                why = why or (
+                    f"{o.placement}'s advantage not sustained yet ({lasted_s:.3g} s < {self.sustain_s:.3g} s)"
+                )
+            else:
+                allowed.add(o.placement)
+        for key in [k for k in self._better_since if k[0] == edge.edge_id]:
+            if key[1] not in {o.placement for o in opts}:
+                del self._better_since[key]
+        return _Gate(current.placement, current_ok, frozenset(allowed), why)
+
+    def _candidates(self, edge: EdgeObservation, opts: Sequence[OptionCost], gate: _Gate) -> list[_Candidate]:
+        # Key per option: (switch not allowed yet, infeasibility, cost with the current placement
+        # discounted by the hysteresis margin). Infeasibility is 0 for an option that keeps up
+        # (the held one within its band), else 1 + its bottleneck in frame periods: when nothing
+        # keeps up the option closest to keeping up is taken rather than always local. An offload
+        # that lacks target capacity is still refused by the capacity constraint.
+        period_s = edge.frame_period_s
+        h = self.hysteresis
 
         def infeasibility(o: OptionCost) -> float:
             return 0.0 if o.feasible else 1.0 + min(o.bottleneck_s / period_s, 1e6)
 
-        current = self._current_option(edge.edge_id, opts)
-        # An infeasible current placement is left at once for a feasible one; when none keeps
-        # up, the current one is held like a feasible one (hysteresis and dwell apply to its
-        # overload too), so that noisy measurements on a loaded machine do not make it flap.
-        if current is None or (not current.feasible and any(o.feasible for o in opts)):
-            keys = [(infeasibility(o), 0.0, o.cost) for o in opts]
-        else:
-            dwelling = now_s - self._held_since_s[edge.edge_id] < self.min_dwell_s
-            keys = []
-            for o in opts:
-                if o.placement == current.placement:
-                    held = infeasibility(o) * (1.0 - self.hysteresis) if not o.feasible else 0.0
-                    keys.append((held, 0.0, o.cost * (1.0 - self.hysteresis)))
-                elif current.feasible:
-                    keys.append((infeasibility(o), 1.0 if dwelling else 0.0, o.cost))
-                else:
-                    # Nothing keeps up: within the dwell time the current placement is kept.
-                    keys.append((infeasibility(o) + (_DWELL_PENALTY if dwelling else 0.0), 0.0, o.cost))
+        keys: list[Key] = []
+        for o in opts:
+            if o.placement == gate.current:
+                held = 0.0 if gate.current_ok else infeasibility(o) * (1.0 - h)
+                keys.append((0.0, held, o.cost * (1.0 - h)))
+            else:
+                keys.append((0.0 if o.placement in gate.allowed else 1.0, infeasibility(o), o.cost))
         return [(key, o.target_id, i) for i, (o, key) in enumerate(zip(opts, keys, strict=True))]
 
     def _overloaded_offloads(
@@ -826,12 +1006,14 @@ class Scheduler:
         options: Sequence[Sequence[OptionCost]],
         chosen: list[int],
         targets: Sequence[TargetObservation],
+        gates: Sequence[_Gate],
     ) -> list[int]:
         """For an edge left with no placement that keeps up, allow a target without enough spare
         capacity when it is still closer to keeping up: it then delivers ``spare_fps``, i.e.
         one frame per ``1/spare_fps``, against the chosen option's bottleneck (the current
         placement's discounted by the hysteresis margin). Targets' spare shrinks as they are
-        used, so capacity is still shared out, and a full target (no spare) is never taken."""
+        used, so capacity is still shared out, and a full target (no spare) is never taken.
+        Only switches the gate allows are considered."""
         used: dict[str, float] = {}
         for edge, opts, j in zip(edges, options, chosen, strict=True):
             if opts[j].target_id is not None:
@@ -839,17 +1021,19 @@ class Scheduler:
         spare = {t.target_id: t.spare_fps for t in targets}
         for k, (edge, opts) in enumerate(zip(edges, options, strict=True)):
             picked = opts[chosen[k]]
-            if picked.feasible:
+            if picked.feasible or (picked.placement == gates[k].current and gates[k].current_ok):
                 continue
-            margin = (1.0 - self.hysteresis) if picked.placement == self._placement.get(edge.edge_id) else 1.0
+            margin = (1.0 - self.hysteresis) if picked.placement == gates[k].current else 1.0
             best_j, best_s = chosen[k], picked.bottleneck_s * margin
             for j, o in enumerate(opts):
-                if o.target_id is None or j == chosen[k]:
+                if o.target_id is None or j == chosen[k] or o.placement not in gates[k].allowed:
                     continue
                 left = spare.get(o.target_id, 0.0) - used.get(o.target_id, 0.0)
                 if left <= 0:
                     continue
                 effective_s = max(o.bottleneck_s, 1.0 / left)
+                if o.placement == gates[k].current:
+                    effective_s *= 1.0 - self.hysteresis
                 if effective_s < best_s:
                     best_j, best_s = j, effective_s
             if best_j != chosen[k]:
@@ -865,25 +1049,49 @@ class Scheduler:
         placement = self._placement.get(edge_id)
         return next((o for o in opts if o.placement == placement), None)
 
+    def _record_switch(self, edge_id: str, previous: str | None, new: str, now_s: float) -> None:
+        """Back-off: a switch back to the placement left less than ``flap_window_s`` ago doubles
+        the dwell time; a placement held for ``flap_window_s`` resets it."""
+        dwell = self.dwell_s(edge_id)
+        if previous is not None:
+            held_s = now_s - self._held_since_s.get(edge_id, now_s)
+            left = self._left.get(edge_id)
+            # The window stretches with the dwell, so that a backed-off edge still counts its
+            # switch-backs; each full window held halves the dwell again (forgets slowly).
+            window_s = max(self.flap_window_s, 2.0 * dwell)
+            if left is not None and left[0] == new and now_s - left[1] < window_s:
+                dwell = min(self.max_dwell_s, max(dwell, self.min_dwell_s, 0.5) * 2.0)
+                self.switch_backs += 1
+            else:
+                dwell = max(self.min_dwell_s, dwell / 2.0 ** int(held_s // window_s))
+            self._left[edge_id] = (previous, now_s)
+            self.switches += 1
+        self._dwell_s[edge_id] = dwell
+        self._placement[edge_id] = new
+        self._held_since_s[edge_id] = now_s
+        for key in [k for k in self._better_since if k[0] == edge_id]:
+            del self._better_since[key]
+
     def _decision(
-        self, edge: EdgeObservation, opts: Sequence[OptionCost], chosen: OptionCost, now_s: float
+        self, edge: EdgeObservation, opts: Sequence[OptionCost], chosen: OptionCost, now_s: float, gate: _Gate
     ) -> Decision:
         previous = self._placement.get(edge.edge_id)
         current = self._current_option(edge.edge_id, opts)
         changed = previous != chosen.placement
         if changed:
-            self._placement[edge.edge_id] = chosen.placement
-            self._held_since_s[edge.edge_id] = now_s
+            self._record_switch(edge.edge_id, previous, chosen.placement, now_s)
         held_since_s = self._held_since_s[edge.edge_id]
 
         feasible = [o for o in opts if o.feasible]
         best = min(feasible, key=lambda o: o.cost) if feasible else opts[0]
-        if not chosen.feasible:
+        if not chosen.feasible and not (chosen.placement == gate.current and gate.current_ok):
             reason = (
                 f"no feasible placement, local fallback: {chosen.reason}"
                 if chosen.placement == LOCAL
                 else f"no feasible placement, {chosen.placement} is closest to keeping up: {chosen.reason}"
             )
+            if not changed and gate.why:
+                reason += f" (held: {gate.why})"
         elif previous is None:
             reason = f"first decision: {chosen.placement} at cost {chosen.cost:.4g}"
             if best.placement != chosen.placement:
@@ -891,7 +1099,7 @@ class Scheduler:
         elif changed:
             if current is None:
                 reason = f"switched from {previous}: its target is gone"
-            elif not current.feasible:
+            elif not gate.current_ok:
                 reason = f"switched from {previous}: it became infeasible ({current.reason})"
             elif chosen.cost < current.cost:
                 saving = 1.0 - chosen.cost / current.cost
@@ -902,11 +1110,10 @@ class Scheduler:
             else:
                 reason = f"switched from {previous}: its target's capacity went to other edges"
         elif best.placement != chosen.placement and best.cost < chosen.cost:
-            held_s = now_s - held_since_s
-            if held_s < self.min_dwell_s:
+            if gate.why and best.placement not in gate.allowed:
                 reason = (
-                    f"held {chosen.placement}: held {held_s:.3g} s < min dwell {self.min_dwell_s:.3g} s "
-                    f"({best.placement} costs {best.cost:.4g} vs {chosen.cost:.4g})"
+                    f"held {chosen.placement}: {gate.why} ({best.placement} costs {best.cost:.4g} "
+                    f"vs {chosen.cost:.4g})"
                 )
             elif best.cost >= chosen.cost * (1.0 - self.hysteresis):
                 reason = (
@@ -933,4 +1140,17 @@ class Scheduler:
             dvfs=dvfs,
             changed=changed,
             held_since_s=held_since_s,
+            options=tuple(opts),
         )
+
+
+@dataclass(frozen=True)
+class _Gate:
+    """One edge's switching gate for one decision: its current placement (None at first), whether
+    that still counts as keeping up (within the hysteresis band), the placements it may take now,
+    and why a better one is held back (empty when none is)."""
+
+    current: str | None
+    current_ok: bool
+    allowed: frozenset[str]
+    why: str

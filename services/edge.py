@@ -8,6 +8,22 @@ or ``peer:<edge>``) and reports telemetry every ``telemetry_interval_s``.
 As a peer, an edge also fuses frames that other edges offload to it (``services.offload_worker``,
 the cloud's code) and publishes the fragments under its own relay key for the origin's stream.
 
+Handovers that lose nothing:
+
+* The last frame of the stream is always fused here (the edge switches to local for it), so
+  the stream's ``final`` fragment comes from this edge's own outbox and reaches the cloud
+  exactly once (re-sent until acknowledged) whatever the placement was at the end.
+* While offloading, every packet sent since the last durable fragment of the session is kept
+  (an :class:`Outbox`, spilled to disk past its memory bound). The target reports each fragment
+  it hands on (``OffloadProgress``: which packets it holds, the pose of its last frame); a
+  fragment is durable once the cloud stored it (the cloud's own, at once; a peer's, when the
+  cloud acks the relayed fragment). When the target goes away (its liveliness token is lost,
+  or it does not answer the session's end in ``offload_done_timeout_s``, or answers that it does
+  not know the session) the edge falls back to local: it resumes from the last durable point
+  and re-processes the kept packets itself, numbering fragments on from there, so that the
+  cloud gets every frame once; the session's partial fragment, which died with the target, is
+  rebuilt here. No end is sent for an abandoned session (the target must not flush its part).
+
 Emulated conditions (benchmarks and tests): ``link_rate_limit_bps`` / ``link_rate_schedule`` put
 every payload through a token bucket (:class:`LinkShaper`), so the measured link rate is the
 emulated one; ``cpu_share`` stretches every stretch of compute by a sleep of
@@ -28,7 +44,7 @@ import cv2
 import numpy as np
 import zenoh
 
-from edge_node.offload import encode_frame
+from edge_node.offload import FrameDecodeError, decode_frame, encode_frame
 from edge_node.pipeline import EdgePipeline
 from edge_node.sources import open_source
 from proto import (
@@ -38,11 +54,13 @@ from proto import (
     FramePacket,
     OffloadDone,
     OffloadEnd,
+    OffloadProgress,
     ProtoError,
     Telemetry,
     decode,
     encode,
 )
+from proto.keys import node_id_from_key
 from proto.sealing import load_key, open_sealed, seal
 from scheduler.profiles import load_profile
 from services.config import Settings
@@ -249,6 +267,15 @@ class EdgeNode(Node):
         self._done_msg: OffloadDone | None = None
         self.frames_offloaded = 0
         self.frames_to_peer = 0
+        # The handover state of the open offload session (see the module docstring).
+        self.replay = Outbox(es.outbox_memory_bytes, es.spill_dir / f"{es.id}-replay")
+        self._session_ref: tuple[Any, np.ndarray, int] | None = None  # (frame or None, T, seq start)
+        self._progress: dict[int, tuple[int, np.ndarray]] = {}  # fragment seq -> (packets before, T)
+        self._durable: tuple[int, int, np.ndarray] | None = None  # (packets before, next seq, T)
+        self._targets_down: set[str] = set()
+        self._target_lost = threading.Event()
+        self.frames_replayed = 0
+        self.offload_fallbacks = 0
         self.fragments_remote = 0
         self.local_ms: list[float] = []  # per local frame, throttle stall included
         self.offload_ms: list[float] = []  # per offloaded frame: encoding (compute) only
@@ -315,9 +342,16 @@ class EdgeNode(Node):
     # -- messages in -------------------------------------------------------------------------
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
-            ack = decode(sample.payload.to_bytes(), (Ack, OffloadDone), limits=self.limits)
+            ack = decode(sample.payload.to_bytes(), (Ack, OffloadDone, OffloadProgress), limits=self.limits)
         except ProtoError as e:
             self.log.warning("refused ack on %s: %s", sample.key_expr, e)
+            return
+        if isinstance(ack, OffloadProgress):
+            if ack.edge_id == self.node_id:
+                with self._lock:
+                    if ack.session == self.offload_session and self.mode != "local":
+                        self._progress[ack.fragment_seq] = (ack.packets_before, ack.T_edge_cam_last)
+                        self._advance_durable_locked()
             return
         if isinstance(ack, OffloadDone):
             # The first answer for this session counts (a re-sent end can draw a second one).
@@ -336,11 +370,48 @@ class EdgeNode(Node):
             return
         if ack.status == "rejected":
             self.log.error("cloud rejected fragment %d: %s", ack.seq, ack.reason)
+        self._targets_down.discard(self.settings.cloud.id)  # it answered: it is up
         item = self.outbox.ack(ack.seq)
         with self._lock:
             if item is not None:
                 self.ack_rtt_ms.append((time.time() - item.last_sent) * 1e3)
             self.acked.add(ack.seq)
+            if item is None and ack.seq in self._progress:
+                self._advance_durable_locked()  # a peer's relayed fragment is now stored
+
+    def _advance_durable_locked(self) -> None:
+        """Move the session's durable point to its latest fragment that the cloud holds, and let
+        go of the kept packets it covers (but the last one: the frame to resume from)."""
+        peer = self.mode.startswith("peer:")
+        for seq in sorted(self._progress, reverse=True):
+            if peer and seq not in self.acked:
+                continue
+            before, T = self._progress[seq]
+            if self._durable is None or before > self._durable[0]:
+                self._durable = (before, seq + 1, T)
+                for old in [k for k in self.replay.seqs() if k < before - 1]:
+                    self.replay.ack(old)
+            break
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        """Watch the nodes we offload to: a lost token means that target is gone."""
+        try:
+            node_id = node_id_from_key(str(sample.key_expr))
+        except ProtoError:
+            return
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._targets_down.add(node_id)
+            if node_id == self._target_node(self.mode):
+                self.log.warning("offload target %s lost its liveliness", node_id)
+                self._target_lost.set()
+        else:
+            self._targets_down.discard(node_id)
+
+    def _target_node(self, mode: str) -> str | None:
+        """The node id behind a placement (None for local)."""
+        if mode == "cloud":
+            return self.settings.cloud.id
+        return parse_peer(mode)
 
     def _on_decision(self, sample: zenoh.Sample) -> None:
         try:
@@ -436,12 +507,10 @@ class EdgeNode(Node):
         if not self.settings.edge.follow_scheduler:
             return "local"
         p = self.placement
-        if p == "cloud":
-            return "cloud"
-        peer = parse_peer(p)
-        if peer is not None and peer != self.node_id:
-            return p
-        return "local"
+        target = self._target_node(p)
+        if target is None or target == self.node_id or target in self._targets_down:
+            return "local"  # never offload to a node known to be gone
+        return p
 
     def _frames_key(self) -> str:
         peer = parse_peer(self.mode)
@@ -462,12 +531,20 @@ class EdgeNode(Node):
         frag = self.pipeline.flush()
         if frag is not None:
             self._send(frag)
-        self.offload_session += 1
-        self._offload_seq = 0
-        self._done.clear()
-        self._done_msg = None
-        self.mode = target
         start = self.pipeline.next_seq
+        T_ref = self.pipeline.T_edge_cam_last.copy()
+        with self._lock:
+            self.offload_session += 1
+            self._offload_seq = 0
+            self._done.clear()
+            self._done_msg = None
+            self._progress.clear()
+            self._durable = None
+            self._session_ref = (self._last_frame, T_ref, start)
+            self._target_lost.clear()
+            self.mode = target
+        if self._target_node(target) in self._targets_down:
+            self._target_lost.set()
         if self._last_frame is not None:
             ref = encode_frame(
                 self._last_frame,
@@ -487,7 +564,8 @@ class EdgeNode(Node):
         )
 
     def _end_offload(self, end_of_stream: bool) -> None:
-        """cloud/peer -> local (or the end of the stream): wait until the target says where we resume."""
+        """cloud/peer -> local (or the end of the stream): wait until the target says where we
+        resume; if it is gone, or does not answer in time, or lost the session, fall back."""
         end = OffloadEnd(
             edge_id=self.node_id,
             session=self.offload_session,
@@ -495,36 +573,112 @@ class EdgeNode(Node):
             end_of_stream=end_of_stream,
             frames_total=self.frames_done if end_of_stream else None,
         )
+        if self._target_lost.is_set():
+            self._fall_back(f"{self.mode} lost its liveliness")  # no end: it must not flush
+            return
         payload = encode(end, limits=self.limits)
         self._put_frame(payload)
         timeout = self.settings.edge.offload_done_timeout_s
         deadline = time.time() + timeout
-        # Re-sent every few seconds: an end lost on the way (a target restarting, a router blip)
-        # must not leave the stream hanging; a target that already closed the session answers a
-        # duplicate as an unknown session, which is ignored here (it is not this session's).
-        while not self._done.wait(min(END_RESEND_S, max(0.0, deadline - time.time()))):
+        next_resend = time.time() + END_RESEND_S
+        # Re-sent every few seconds: an end lost on the way (a router blip) must not leave the
+        # stream hanging; a target that already closed the session answers a duplicate with
+        # the same reply (or as an unknown session, which is ignored here).
+        while not self._done.wait(0.1):
+            if self._target_lost.is_set():
+                self._fall_back(f"{self.mode} lost its liveliness while closing session {end.session}")
+                return
             if time.time() >= deadline or self.stop.is_set():
                 break
-            self._put_frame(payload)
-        if not self._done.is_set() or self._done_msg is None:
+            if time.time() >= next_resend:
+                self._put_frame(payload)
+                next_resend = time.time() + END_RESEND_S
+        done = self._done_msg
+        if not self._done.is_set() or done is None:
+            if self.stop.is_set():
+                return  # shutting down: the stream is left open and replayed on restart
             self.offload_errors += 1
-            self.log.error(
-                "%s did not close offload session %d within %.0f s", self.mode, self.offload_session, timeout
-            )
-            next_seq, T = self.pipeline.next_seq, self.pipeline.T_edge_cam_last
-        else:
-            done = self._done_msg
-            # Never behind our own count: a target that lost the session must not reuse numbers.
-            next_seq = max(done.next_fragment_seq, self.pipeline.next_seq)
-            T = done.T_edge_cam_last if done.T_edge_cam_last is not None else self.pipeline.T_edge_cam_last
-            self.fragments_remote += next_seq - self.pipeline.next_seq
+            self._fall_back(f"{self.mode} did not close offload session {end.session} within {timeout:.0f} s")
+            return
+        if done.T_edge_cam_last is None and end.frames_sent > 0:
+            # A target that restarted: it has no session, its part of it died with it.
+            self._fall_back(f"{self.mode} does not know offload session {end.session}")
+            return
+        # Never behind our own count: a target that lost the session must not reuse numbers.
+        next_seq = max(done.next_fragment_seq, self.pipeline.next_seq)
+        T = done.T_edge_cam_last if done.T_edge_cam_last is not None else self.pipeline.T_edge_cam_last
+        self.fragments_remote += next_seq - self.pipeline.next_seq
         if not end_of_stream and self._last_frame is not None:
             self.pipeline.resume(self._last_frame.color, self._last_frame.depth_m, T, next_seq)
         else:
             self.pipeline.next_seq = next_seq
         self.log.info("%s closed session %d (fragments from %d)", self.mode, self.offload_session, next_seq)
-        self.mode = "local"
+        self._close_session()
+
+    def _close_session(self) -> None:
+        with self._lock:
+            self.mode = "local"
+            self._progress.clear()
+            self._durable = None
+            self._session_ref = None
+        for seq in self.replay.seqs():
+            self.replay.ack(seq)
         self.switches += 1
+
+    def _fall_back(self, why: str) -> None:
+        """The target is gone: resume locally from the session's last durable point and
+        re-process every kept packet after it, numbering fragments on from there."""
+        with self._lock:
+            durable = self._durable
+            ref = self._session_ref
+            session = self.offload_session
+            # From here on that session's progress is ignored: nothing kept is let go under us.
+            self.mode = "local"
+        assert ref is not None
+        kept = sorted(self.replay.seqs())
+        if durable is not None:
+            before, next_seq, T = durable
+            remote = next_seq - ref[2]
+            ref_pkt = self.replay.payload(before - 1)
+            start_frame = self._decode_kept(ref_pkt) if ref_pkt is not None else None
+            if start_frame is None:
+                raise RuntimeError(f"offload session {session}: the frame to resume from is not kept")
+            self.pipeline.resume(start_frame.color, start_frame.depth_m, T, next_seq)
+        else:
+            before, remote = 0, 0
+            frame, T, next_seq = ref
+            if frame is not None:
+                self.pipeline.resume(frame.color, frame.depth_m, T, next_seq)
+            else:
+                self.pipeline.next_seq = next_seq  # the session began the stream
+        self.fragments_remote += remote
+        self.offload_fallbacks += 1
+        self.log.warning(
+            "%s: falling back to local, re-processing %d frames of session %d from fragment %d",
+            why,
+            sum(1 for k in kept if k >= before),
+            session,
+            next_seq,
+        )
+        for seq in kept:
+            if seq < before:
+                continue
+            frame = self._decode_kept(self.replay.payload(seq))
+            if frame is None:
+                self.log.error("kept frame %d of session %d unreadable: lost", seq, session)
+                continue
+            self._local(frame)
+            self.frames_replayed += 1
+        self._close_session()
+
+    def _decode_kept(self, payload: bytes | None) -> Any:
+        if payload is None:
+            return None
+        try:
+            return decode_frame(decode(payload, FramePacket, limits=self.limits))
+        except (ProtoError, FrameDecodeError) as e:
+            self.log.error("kept frame unreadable: %s", e)
+            return None
 
     def _put_frame(self, payload: bytes) -> float:
         key = self._frames_key()
@@ -543,6 +697,8 @@ class EdgeNode(Node):
         self.throttle.after(time.perf_counter() - t0)
         t_encode_ms = (time.perf_counter() - t0) * 1e3
         self._pending_seq_start = None
+        # Kept (unsealed) until a durable fragment covers it, to re-process if the target dies.
+        self.replay.add(self._offload_seq, self._frames_key(), payload, time.time())
         t_tx_ms = self._put_frame(payload) * 1e3
         self._offload_seq += 1
         self.frames_offloaded += 1
@@ -668,6 +824,7 @@ class EdgeNode(Node):
             s.declare_subscriber(self.keys.peer_done_for(self.node_id), self._on_ack),
             s.declare_subscriber(self.keys.decision(self.node_id), self._on_decision),
             s.declare_subscriber(self.keys.peer_frames_for(self.node_id), self._on_peer_frames),
+            s.liveliness().declare_subscriber(self.keys.alive_all(), self._on_liveliness),
         ]
         self.every(self.settings.telemetry_interval_s, self._telemetry)
         self.every(min(0.5, self.settings.edge.ack_timeout_s / 2), self._resend_due)
@@ -684,7 +841,8 @@ class EdgeNode(Node):
                 break
             keep = self._pace(period)
             self.frames_seen += 1
-            if not keep:
+            last = self.frames_seen >= self.frames_total
+            if not keep and not last:  # the last frame is never dropped: it closes the stream
                 self.frames_dropped += 1
                 continue
             self.raw_rgbd_bytes += frame.color.nbytes + frame.depth_m.size * 2  # 16-bit depth
@@ -692,7 +850,12 @@ class EdgeNode(Node):
                 self._measure_offload_size(frame)
             if self.frames_done in (3, 10):
                 self._telemetry()  # a first measurement for the scheduler, before the periodic one
-            want = self._wanted_mode()
+            if self.mode != "local" and self._target_lost.is_set():
+                t0 = time.time()
+                self._fall_back(f"{self.mode} lost its liveliness")
+                self._pace_offset_s += time.time() - t0
+            # The stream's last frame is fused here, so that its final fragment is ours.
+            want = "local" if last else self._wanted_mode()
             if want != self.mode:
                 self._switch(want)
             if self.mode != "local":
@@ -708,11 +871,14 @@ class EdgeNode(Node):
                 "stopped at frame %d of %d: stream left open", self.frames_done, self.frames_total
             )
         elif self.mode != "local":
-            self._end_offload(end_of_stream=True)  # the target closes the stream's last fragment
+            self._end_offload(end_of_stream=True)  # only if the last frame never came
         elif self.frames_done:
-            last = self.pipeline.finish(frames_total=self.frames_done)
-            if last is not None:
-                self._send(last)
+            # The last frame was fused here (see above), so a fragment is open to close the stream.
+            last_frag = self.pipeline.finish(frames_total=self.frames_done)
+            if last_frag is not None:
+                self._send(last_frag)
+            else:
+                self.log.error("the source ended early, after a handover: the stream's end is not marked")
         self.t_run_end = time.time()
         self.state = "draining"
         deadline = time.time() + self.settings.edge.drain_timeout_s
@@ -774,6 +940,9 @@ class EdgeNode(Node):
             "mode": self.mode,
             "placement_switches": self.switches,
             "offload_errors": self.offload_errors,
+            "offload_fallbacks": self.offload_fallbacks,
+            "frames_replayed": self.frames_replayed,
+            "replay_kept": len(self.replay),
             "fragments_acked": acked,
             "fragments_unacked": unacked,
             "resends": self.resends,

@@ -5,6 +5,15 @@ receive the same ``FramePacket`` / ``OffloadEnd`` protocol and run one :class:`E
 offloading edge, numbering fragments in the origin edge's sequence so that the cloud sees one
 unbroken stream whichever node fused each part of it. What happens to a fragment (stored and
 fused in the cloud, relayed to the cloud by a peer) is the caller's ``on_fragment`` callback.
+
+Handover: after each fragment it hands on, the worker answers the packet with an
+:class:`OffloadProgress` (the caller publishes it where it publishes ``OffloadDone``: the
+origin's ack key, or the peer-done key), saying which of the session's packets that fragment
+covers and the pose of its last frame. The origin keeps every packet sent since the last such
+point that is durable (the cloud stores a fragment before ``on_fragment`` returns; a peer's
+relayed fragment is durable once the cloud acks it), so that when this node goes away it can
+re-process exactly the packets that are in no stored fragment, from that pose, numbering its
+fragments on from there: no frame lost, none fused twice.
 """
 
 from __future__ import annotations
@@ -16,7 +25,7 @@ from dataclasses import dataclass
 
 from edge_node.offload import FrameDecodeError, decode_frame
 from edge_node.pipeline import EdgeParams, EdgePipeline
-from proto import Fragment, FramePacket, OffloadDone, OffloadEnd
+from proto import Fragment, FramePacket, OffloadDone, OffloadEnd, OffloadProgress
 
 
 @dataclass
@@ -68,8 +77,9 @@ class OffloadWorkers:
         finally:
             self._callback_s += time.perf_counter() - t0
 
-    def handle(self, msg: FramePacket | OffloadEnd) -> OffloadDone | None:
-        """Process one message; an ``OffloadEnd`` returns the ``OffloadDone`` to send back.
+    def handle(self, msg: FramePacket | OffloadEnd) -> OffloadDone | OffloadProgress | None:
+        """Process one message; returns what to send back to the origin: the ``OffloadDone`` for
+        an ``OffloadEnd``, an ``OffloadProgress`` for a packet that closed a fragment, else None.
 
         ``busy_s`` grows by the time spent decoding, tracking and fusing the frame into its
         fragment, not by what ``on_fragment`` does with a finished fragment; ``last_busy_s``
@@ -79,22 +89,22 @@ class OffloadWorkers:
         cb0 = self._callback_s
         try:
             if isinstance(msg, FramePacket):
-                self.packet(msg)
-                return None
+                return self.packet(msg)
             return self.end(msg)
         finally:
             self.last_busy_s = time.perf_counter() - t0 - (self._callback_s - cb0)
             self.busy_s += self.last_busy_s
 
-    def packet(self, pkt: FramePacket) -> None:
-        """Track and fuse one offloaded frame (the first of a session only sets the reference)."""
+    def packet(self, pkt: FramePacket) -> OffloadProgress | None:
+        """Track and fuse one offloaded frame (the first of a session only sets the reference);
+        returns the progress note when the frame closed a fragment (handed on by then)."""
         edge_id = pkt.meta.edge_id
         try:
             frame = decode_frame(pkt)
         except FrameDecodeError as e:
             self.frames_rejected += 1
             self.log.warning("offloaded frame refused: %s", e)
-            return
+            return None
         w = self.sessions.get(edge_id)
         if pkt.fragment_seq_start is not None or w is None or w.session != pkt.session:
             w = self.sessions[edge_id] = OffloadSession(
@@ -103,7 +113,7 @@ class OffloadWorkers:
             w.pipeline.next_seq = pkt.fragment_seq_start or 0
             if pkt.T_edge_cam_ref is not None:
                 w.pipeline.resume(frame.color, frame.depth_m, pkt.T_edge_cam_ref, w.pipeline.next_seq)
-                return
+                return None
         self.frames_received += 1
         if pkt.seq != w.next_packet and w.next_packet:
             w.gaps += abs(pkt.seq - w.next_packet)
@@ -113,6 +123,18 @@ class OffloadWorkers:
         self.frame_ms.append((time.perf_counter() - t0) * 1e3)
         for frag in frags:
             self.on_fragment(frag)
+        if not frags:
+            return None
+        # A fragment closes when the next frame arrives (or, over the block budget, just before
+        # it is fused): it holds the packets before this one.
+        last = frags[-1]
+        return OffloadProgress(
+            edge_id=edge_id,
+            session=w.session,
+            fragment_seq=last.seq,
+            packets_before=pkt.seq,
+            T_edge_cam_last=last.T_edge_frag @ last.T_frag_cam[-1],
+        )
 
     def end(self, end: OffloadEnd) -> OffloadDone:
         """Close a session: flush (or finish, at the end of the stream) its open fragment."""

@@ -3,11 +3,17 @@
 It turns each node's telemetry into the policy's observations (``scheduler.policy``), decides
 every ``decide_interval_s`` and publishes a ``Decision`` on ``…/decision/<edge_id>`` whenever the
 placement changes, and as a heartbeat every few seconds otherwise, so that a restarted edge
-learns its placement quickly.
+learns its placement quickly. A node whose liveliness token goes away (killed, cut off) is
+forgotten at once and the placements are decided again then, not when its telemetry goes stale.
+
+Every change is logged with the cost terms of every option (latency, energy, cost, bottleneck,
+feasibility) and the smoothed measurements they came from, so that a placement can be explained
+from the log alone.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from typing import Any
@@ -15,6 +21,8 @@ from typing import Any
 import zenoh
 
 from proto import Decision, ProtoError, Telemetry, decode, encode
+from proto.keys import node_id_from_key
+from scheduler.policy import Decision as PolicyDecision
 from scheduler.policy import EdgeObservation, Scheduler, TargetObservation, Weights
 from scheduler.profiles import DeviceProfile, ProfileError, load_profile
 from services.config import Settings
@@ -58,6 +66,7 @@ class SchedulerNode(Node):
         self.limits = settings.limits()
         self._profiles: dict[str, DeviceProfile] = {}
         self._lock = threading.Lock()
+        self._decide_now = threading.Event()  # a node was lost: decide before the interval is up
         self._seq = 0
         self._last_sent: dict[str, tuple[str, float]] = {}
         self.telemetry_received = 0
@@ -65,6 +74,7 @@ class SchedulerNode(Node):
         self.decisions_published = 0
         self.placements: dict[str, str] = {}
         self.changes = 0
+        self.nodes_lost = 0
 
     def _profile(self, name: str) -> DeviceProfile | None:
         if name not in self._profiles:
@@ -165,6 +175,64 @@ class SchedulerNode(Node):
             unix_s=tel.unix_s,
         )
 
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        """A node's liveliness token went away: forget it now and decide again at once."""
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        try:
+            node_id = node_id_from_key(str(sample.key_expr))
+        except ProtoError:
+            return
+        with self._lock:
+            known = node_id in self.policy.targets or node_id in self.policy.edges
+            self.policy.remove_target(node_id)
+            self.policy.remove_edge(node_id)
+        if known:
+            self.nodes_lost += 1
+            self.log.warning("%s lost its liveliness: forgotten, deciding again", node_id)
+            # Not from here: a put inside a liveliness callback can block Zenoh's own thread.
+            self._decide_now.set()
+
+    def _log_decision(self, d: PolicyDecision, obs: EdgeObservation | None) -> None:
+        """The cost terms behind a decision: INFO when it changes the placement, else DEBUG."""
+        level = logging.INFO if d.changed else logging.DEBUG
+        if not self.log.isEnabledFor(level):
+            return
+        terms = "; ".join(
+            f"{o.placement}: C={o.cost:.4g} L={o.latency_s * 1e3:.3g}ms E={o.energy_j:.4g}J "
+            f"bottleneck={o.bottleneck_s * 1e3:.3g}ms {'ok' if o.feasible else 'infeasible'}"
+            for o in (d.options or (d.option,))
+        )
+        measured = (
+            f"t_exec={obs.t_exec_local_s * 1e3:.3g}ms encode={obs.t_encode_s * 1e3:.3g}ms "
+            f"link={obs.link_rate_bps / 1e6:.3g}Mbit/s frame={obs.frame_bytes_offload / 1e3:.3g}kB"
+            if obs is not None
+            else ""
+        )
+        self.log.log(
+            level,
+            "decision %s -> %s (%s) | %s | smoothed %s | dwell %.3g s",
+            d.edge_id,
+            d.placement,
+            d.reason,
+            terms,
+            measured,
+            self.policy.dwell_s(d.edge_id),
+        )
+
+    def _decide_loop(self) -> None:
+        """Decide every ``decide_interval_s``, or at once when a node was lost."""
+        interval = self.settings.scheduler.decide_interval_s
+        while not self.stop.is_set():
+            self._decide_now.wait(interval)
+            self._decide_now.clear()
+            if self.stop.is_set():
+                return
+            try:
+                self._decide()
+            except Exception:  # one bad decision round must not end the scheduler
+                self.log.exception("decision failed")
+
     def _decide(self) -> None:
         assert self.session is not None
         now = time.time()
@@ -174,7 +242,9 @@ class SchedulerNode(Node):
             return
         with self._lock:
             decisions = self.policy.decide(now)
+            held = self.policy.edges
         for eid, d in decisions.items():
+            self._log_decision(d, held.get(eid))
             last = self._last_sent.get(eid)
             if last is not None and last[0] == d.placement and now - last[1] < HEARTBEAT_S:
                 continue
@@ -234,8 +304,13 @@ class SchedulerNode(Node):
     def main_loop(self) -> None:
         assert self.session is not None
         sub = self.session.declare_subscriber(self.keys.telemetry_all(), self._on_telemetry)
-        self.every(self.settings.scheduler.decide_interval_s, self._decide)
+        alive = self.session.liveliness().declare_subscriber(self.keys.alive_all(), self._on_liveliness)
+        decider = threading.Thread(target=self._decide_loop, daemon=True, name="scheduler-decide")
+        decider.start()
         self.stop.wait()
+        self._decide_now.set()
+        decider.join(5.0)
+        alive.undeclare()
         sub.undeclare()
 
     def stats(self) -> dict[str, Any]:
@@ -244,5 +319,7 @@ class SchedulerNode(Node):
             "telemetry_rejected": self.telemetry_rejected,
             "decisions_published": self.decisions_published,
             "placement_changes": self.changes,
+            "placement_switch_backs": self.policy.switch_backs,
+            "nodes_lost": self.nodes_lost,
             "placements": dict(self.placements),
         }

@@ -168,6 +168,14 @@ def access_control(
             _rule(f"{n}-alive-in", "ingress", ["liveliness_token"], [f"{P}/alive/{n}"]),
         ]
 
+    def alive_watch(n: str) -> list[dict[str, Any]]:
+        """Watching the other nodes' liveliness: an edge notices its offload target die, the
+        scheduler a node it placed work on (tokens carry only node ids)."""
+        return [
+            _rule(f"{n}-alive-watch-in", "ingress", ["declare_liveliness_subscriber"], [f"{P}/alive/*"]),
+            _rule(f"{n}-alive-watch-out", "egress", ["liveliness_token"], [f"{P}/alive/*"]),
+        ]
+
     def edge_reads(e: str) -> list[str]:
         """An edge's decisions; as a peer (placement ``peer:<e>``), the frames offloaded to it and
         the acks of the origins whose fragments it relays (``ack/*``: acks carry only ids and
@@ -190,6 +198,7 @@ def access_control(
             e,
             [
                 *node_common(e),
+                *alive_watch(e),
                 _rule(f"{e}-put-in", "ingress", ["put"], [f"{P}/edge/{e}/**", f"{P}/telemetry/{e}"]),
                 _rule(f"{e}-sub-in", "ingress", ["declare_subscriber"], edge_reads(e)),
                 _rule(f"{e}-put-out", "egress", ["put"], edge_reads(e)),
@@ -200,6 +209,7 @@ def access_control(
         s,
         [
             *node_common(s),
+            *alive_watch(s),
             _rule(f"{s}-put-in", "ingress", ["put"], [f"{P}/decision/*", f"{P}/telemetry/{s}"]),
             _rule(f"{s}-sub-in", "ingress", ["declare_subscriber"], [f"{P}/telemetry/*"]),
             _rule(f"{s}-put-out", "egress", ["put"], [f"{P}/telemetry/*"]),

@@ -1,7 +1,7 @@
 """Faults survived, with the real services as processes on loopback.
 
 - the cloud killed (SIGKILL) mid-run and restarted: nothing acknowledged is lost, nothing is
-  fused twice;
+  fused twice; also while the edges offload their frames to it (no frame lost or fused twice);
 - the scheduler killed mid-run: the edges carry on (fusing locally) and finish;
 - the router killed and restarted on the same port: every node reconnects by itself.
 
@@ -53,11 +53,9 @@ class Bench:
         s.edge.realtime = True
         s.edge.ack_timeout_s = 1.0
         s.edge.spill_dir = work / "spill"
-        # The faults here hit fragments on their way (kill, cut-off, restart) with the edges fusing
-        # locally; the scheduler runs and is obeyed, but its placement is pinned. Left free on this
-        # 2-core machine it switches edges between local and cloud every few seconds, and frames
-        # offloaded to a cloud that is then killed are lost (the edge keeps no copy yet).
-        s.scheduler.fixed_placement = "local"
+        # The scheduler is free: the faults hit whatever placement it chose (offloaded frames are
+        # kept at the edge until a stored fragment holds them, and re-processed there if the
+        # cloud goes away); test_cloud_killed_while_edges_offload_to_it pins it to the cloud.
         self.settings = s
         self.keys = Keys(s.site)
         self.cluster = LocalCluster(s, work)
@@ -159,6 +157,29 @@ def test_cloud_killed_and_restarted(bench: Bench) -> None:
     _check_complete(bench, final)
     log = (bench.cluster.work_dir / "logs" / "cloud.log").read_text()
     assert "reloaded" in log
+
+
+def test_cloud_killed_while_edges_offload_to_it(bench: Bench) -> None:
+    """Frames offloaded to a cloud that is then killed: each edge keeps every packet since its
+    session's last stored fragment, falls back to local when the cloud's liveliness goes, and
+    re-processes exactly those; the cloud's open fragments died with it and are rebuilt at the
+    edges. After the restart the edges offload again; every frame reaches the map once."""
+    bench.settings.scheduler.fixed_placement = "cloud"
+    bench.start()
+    bench.wait(
+        lambda st: "cloud" in st and st["cloud"].stats.get("frames_offloaded_received", 0) >= 25,
+        120,
+        "25 frames offloaded",
+    )
+    bench.cluster.kill("cloud")
+    time.sleep(2.0)
+    bench.cluster.restart("cloud")
+    final = bench.wait_finished()
+    _check_complete(bench, final)
+    st = bench.statuses()
+    assert sum(st[e].stats["offload_fallbacks"] for e in bench.edges) >= 1
+    assert sum(st[e].stats["frames_replayed"] for e in bench.edges) >= 1
+    assert all(st[e].stats["replay_kept"] == 0 for e in bench.edges)
 
 
 def test_scheduler_down_edges_carry_on(bench: Bench) -> None:

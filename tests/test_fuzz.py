@@ -38,6 +38,9 @@ from proto import (
     MeshUpdate,
     Message,
     NodeStatus,
+    OffloadDone,
+    OffloadEnd,
+    OffloadProgress,
     ProtoError,
     SchemaMismatch,
     Telemetry,
@@ -57,6 +60,9 @@ TYPES: tuple[type[Message], ...] = (
     MeshUpdate,
     MeshBlob,
     NodeStatus,
+    OffloadEnd,
+    OffloadDone,
+    OffloadProgress,
 )
 #: Hypothesis examples per property (and per type, but for the envelope property).
 EXAMPLES = {"round_trip": 100, "bytes": 250, "fields": 300, "envelope": 600}
@@ -236,6 +242,32 @@ node_statuses = st.builds(
     stats=st.dictionaries(text, json_like, max_size=5),
 )
 
+offload_ends = st.builds(
+    OffloadEnd,
+    edge_id=ids,
+    session=nonneg,
+    frames_sent=nonneg,
+    end_of_stream=st.booleans(),
+    frames_total=st.none() | nonneg,
+)
+offload_dones = st.builds(
+    OffloadDone,
+    edge_id=ids,
+    session=nonneg,
+    next_fragment_seq=nonneg,
+    frames_processed=nonneg,
+    frames_lost=nonneg,
+    T_edge_cam_last=st.none() | poses,
+)
+offload_progress = st.builds(
+    OffloadProgress,
+    edge_id=ids,
+    session=nonneg,
+    fragment_seq=nonneg,
+    packets_before=nonneg,
+    T_edge_cam_last=poses,
+)
+
 MESSAGES: dict[type[Message], st.SearchStrategy[Message]] = {
     Fragment: fragments(),
     FramePacket: frame_packets(),
@@ -245,6 +277,9 @@ MESSAGES: dict[type[Message], st.SearchStrategy[Message]] = {
     MeshUpdate: mesh_updates(),
     MeshBlob: mesh_blobs,
     NodeStatus: node_statuses,
+    OffloadEnd: offload_ends,
+    OffloadDone: offload_dones,
+    OffloadProgress: offload_progress,
 }
 assert set(MESSAGES) == set(TYPES)
 
@@ -314,6 +349,31 @@ def random_message(cls: type[Message], rng: np.random.Generator) -> Message:
             depth_scale=5000.0,
         )
         return FramePacket(meta=meta, color_jpeg=jpg, depth_png=png, seq=int(rng.integers(0, 10**6)))
+    if cls is OffloadEnd:
+        return OffloadEnd(
+            edge_id=_rng_id(rng),
+            session=int(rng.integers(0, 10**6)),
+            frames_sent=int(rng.integers(0, 10**6)),
+            end_of_stream=bool(rng.integers(0, 2)),
+            frames_total=_maybe(rng, int(rng.integers(0, 10**6))),
+        )
+    if cls is OffloadDone:
+        return OffloadDone(
+            edge_id=_rng_id(rng),
+            session=int(rng.integers(0, 10**6)),
+            next_fragment_seq=int(rng.integers(0, 10**6)),
+            frames_processed=int(rng.integers(0, 10**6)),
+            frames_lost=int(rng.integers(0, 99)),
+            T_edge_cam_last=_maybe(rng, _rng_pose(rng)),
+        )
+    if cls is OffloadProgress:
+        return OffloadProgress(
+            edge_id=_rng_id(rng),
+            session=int(rng.integers(0, 10**6)),
+            fragment_seq=int(rng.integers(0, 10**6)),
+            packets_before=int(rng.integers(0, 10**6)),
+            T_edge_cam_last=_rng_pose(rng),
+        )
     if cls is Telemetry:
         return Telemetry(
             node_id=_rng_id(rng),

@@ -1,17 +1,282 @@
 """Offloading frames to the cloud, and switching placement live without losing or duplicating
-frames: the real services as processes on loopback (see test_faults for the bench)."""
+frames.
+
+The first tests run one real :class:`EdgeNode` in this process against an in-process bus and a
+simulated cloud (the real :class:`OffloadWorkers`, a dict for the fragment store, acks and
+liveliness as the cloud and Zenoh give them), so that a cloud dying at a chosen packet is
+deterministic and fast. The integration tests below run the real services as processes on
+loopback (see test_faults for the bench).
+"""
 
 from __future__ import annotations
 
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+import zenoh
 
+from edge_node.pipeline import EdgeParams
+from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
+from edge_node.sources.tum import write_tum_folder
 from evaluation import ate, read_tum_trajectory
+from proto import Ack, Fragment, FramePacket, Keys, OffloadEnd, OffloadProgress, decode, encode
+from services.config import Settings
+from services.edge import EdgeNode
+from services.offload_worker import OffloadWorkers
 from tests.test_faults import FRAMES, Bench, _check_complete, scene  # noqa: F401  (fixture)
 
-pytestmark = pytest.mark.integration
+# --- an in-process bus and a simulated cloud --------------------------------------------------
+
+
+class _Payload:
+    def __init__(self, data: bytes) -> None:
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class _Sample:
+    def __init__(self, key: str, data: bytes, kind: zenoh.SampleKind = zenoh.SampleKind.PUT) -> None:
+        self.key_expr = key
+        self.payload = _Payload(data)
+        self.kind = kind
+
+
+class _Sub:
+    def __init__(self, subs: list, entry: tuple) -> None:
+        self._subs, self._entry = subs, entry
+
+    def undeclare(self) -> None:
+        if self._entry in self._subs:
+            self._subs.remove(self._entry)
+
+
+class FakeBus:
+    """Delivers every put, in the putting thread, to every subscriber whose key matches."""
+
+    def __init__(self) -> None:
+        self.subs: list[tuple[zenoh.KeyExpr, Callable[[Any], None]]] = []
+        self.live_subs: list[tuple[zenoh.KeyExpr, Callable[[Any], None]]] = []
+
+    def deliver(self, key: str, data: bytes) -> None:
+        ke = zenoh.KeyExpr(key)
+        for sub_ke, handler in list(self.subs):
+            if sub_ke.intersects(ke):
+                handler(_Sample(key, data))
+
+    def liveliness_change(self, key: str, alive: bool) -> None:
+        kind = zenoh.SampleKind.PUT if alive else zenoh.SampleKind.DELETE
+        for sub_ke, handler in list(self.live_subs):
+            if sub_ke.intersects(zenoh.KeyExpr(key)):
+                handler(_Sample(key, b"", kind))
+
+
+class FakeSession:
+    """The part of ``zenoh.Session`` the edge uses."""
+
+    def __init__(self, bus: FakeBus) -> None:
+        self.bus = bus
+
+    def put(self, key: str, payload: bytes, **_kw: Any) -> None:
+        self.bus.deliver(str(key), bytes(payload))
+
+    def declare_subscriber(self, key: str, handler: Callable[[Any], None]) -> _Sub:
+        entry = (zenoh.KeyExpr(key), handler)
+        self.bus.subs.append(entry)
+        return _Sub(self.bus.subs, entry)
+
+    def liveliness(self) -> _Liveliness:
+        return _Liveliness(self.bus)
+
+
+class _Liveliness:
+    def __init__(self, bus: FakeBus) -> None:
+        self.bus = bus
+
+    def declare_subscriber(self, key: str, handler: Callable[[Any], None]) -> _Sub:
+        entry = (zenoh.KeyExpr(key), handler)
+        self.bus.live_subs.append(entry)
+        return _Sub(self.bus.live_subs, entry)
+
+
+class FakeCloud:
+    """Stores fragments first-wins by (edge, seq) and acks them, like the cloud; fuses offloaded
+    frames with the real worker and publishes what it returns on the edge's ack key. ``kill``
+    drops its worker state and queue (what a SIGKILL does) and its liveliness token; the store
+    survives, as the cloud's SQLite does."""
+
+    def __init__(self, bus: FakeBus, keys: Keys, params: EdgeParams, kill_after_packets: int | None) -> None:
+        self.bus, self.keys, self.params = bus, keys, params
+        self.store: dict[tuple[str, int], Fragment] = {}
+        self.kill_after_packets = kill_after_packets
+        self.packets = 0
+        self.killed = threading.Event()
+        self.alive = True
+        self._q: queue.Queue[Any] = queue.Queue()
+        self.workers = OffloadWorkers(params, self._own, logging.getLogger("fake-cloud"))
+        bus.subs.append((zenoh.KeyExpr(keys.fragments_all()), self._on_fragment))
+        bus.subs.append((zenoh.KeyExpr(keys.frames_all()), self._on_frames))
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _own(self, frag: Fragment) -> None:
+        self.store.setdefault((frag.edge_id, frag.seq), frag)
+
+    def _on_fragment(self, sample: _Sample) -> None:
+        if not self.alive:
+            return
+        frag = decode(sample.payload.to_bytes(), Fragment)
+        new = (frag.edge_id, frag.seq) not in self.store
+        self.store.setdefault((frag.edge_id, frag.seq), frag)
+        ack = Ack(edge_id=frag.edge_id, seq=frag.seq, status="stored" if new else "duplicate")
+        self.bus.deliver(self.keys.ack(frag.edge_id), encode(ack))
+
+    def _on_frames(self, sample: _Sample) -> None:
+        if self.alive:
+            self._q.put(decode(sample.payload.to_bytes(), (FramePacket, OffloadEnd)))
+
+    def _loop(self) -> None:
+        while True:
+            msg = self._q.get()
+            if msg is None:
+                return
+            if not self.alive:
+                continue
+            out = self.workers.handle(msg)
+            if out is not None and self.alive:
+                self.bus.deliver(self.keys.ack(out.edge_id), encode(out))
+            if isinstance(msg, FramePacket) and msg.T_edge_cam_ref is None:
+                self.packets += 1
+                if self.kill_after_packets is not None and self.packets == self.kill_after_packets:
+                    self.kill()
+
+    def kill(self) -> None:
+        self.alive = False
+        while not self._q.empty():
+            self._q.get_nowait()
+        self.workers = OffloadWorkers(self.params, self._own, logging.getLogger("fake-cloud"))
+        self.bus.liveliness_change(self.keys.alive("cloud"), alive=False)
+        self.killed.set()
+
+    def restart(self) -> None:
+        self.alive = True
+        self.bus.liveliness_change(self.keys.alive("cloud"), alive=True)
+
+    def close(self) -> None:
+        self._q.put(None)
+
+
+SMALL_FRAMES = 36
+
+
+@pytest.fixture(scope="module")
+def small_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    cfg = SyntheticConfig.from_preset(
+        "room", frames=SMALL_FRAMES, laps=0.5, width=160, height=120, fps_hz=10.0
+    )
+    out = tmp_path_factory.mktemp("smallscene")
+    write_tum_folder(out, SyntheticSource(cfg), fps_hz=10.0)
+    return out
+
+
+def _run_edge(
+    scene_dir: Path, tmp_path: Path, kill_after_packets: int | None, restart_after_s: float = 0.3
+) -> tuple[EdgeNode, FakeCloud]:
+    s = Settings()
+    s.edge.dataset = str(scene_dir)
+    s.edge.spill_dir = tmp_path / "spill"
+    s.edge.ack_timeout_s = 0.3
+    s.edge.params.fragment_frames = 5
+    bus = FakeBus()
+    cloud = FakeCloud(bus, Keys(s.site), s.edge.params, kill_after_packets)
+    edge = EdgeNode(s)
+    edge.placement = "cloud"  # as if the scheduler said so (no decision time: never stale)
+    edge.session = FakeSession(bus)  # type: ignore[assignment]
+    runner = threading.Thread(target=edge.main_loop, daemon=True)
+    runner.start()
+    try:
+        deadline = time.time() + 60
+        restarted = False
+        while edge.state not in ("done", "error"):
+            assert time.time() < deadline, f"edge stuck in {edge.state}: {edge.stats()}"
+            if cloud.killed.is_set() and not restarted:
+                time.sleep(restart_after_s)
+                cloud.restart()
+                restarted = True
+            time.sleep(0.05)
+    finally:
+        edge.stop.set()
+        runner.join(10)
+        cloud.close()
+    return edge, cloud
+
+
+def _check_stream(cloud: FakeCloud, frames: int) -> list[Fragment]:
+    """Every frame in exactly one stored fragment, seqs 0..final without a gap, one final."""
+    frags = [f for (e, _), f in sorted(cloud.store.items()) if e == "edge0"]
+    seqs = [f.seq for f in frags]
+    assert seqs == list(range(len(frags))), seqs
+    indices = np.concatenate([f.frame_indices for f in frags])
+    assert sorted(indices.tolist()) == list(range(frames)), indices.tolist()  # each frame once
+    finals = [f.seq for f in frags if f.final]
+    assert finals == [seqs[-1]], finals  # the stream is closed, exactly once
+    assert frags[-1].frames_total == frames
+    return frags
+
+
+def test_offloaded_stream_ends_with_the_edges_own_final_fragment(small_scene: Path, tmp_path: Path) -> None:
+    edge, cloud = _run_edge(small_scene, tmp_path, kill_after_packets=None)
+    frags = _check_stream(cloud, SMALL_FRAMES)
+    assert frags[-1].frame_indices.tolist() == [SMALL_FRAMES - 1]  # the last frame, fused here
+    st = edge.stats()
+    assert st["frames_offloaded"] == SMALL_FRAMES - 1
+    assert st["offload_fallbacks"] == 0 and st["fragments_unacked"] == 0
+
+
+@pytest.mark.parametrize("kill_after", [7, SMALL_FRAMES - 2])
+def test_cloud_killed_mid_session_no_frame_lost_or_fused_twice(
+    small_scene: Path, tmp_path: Path, kill_after: int
+) -> None:
+    """The cloud dies after fusing ``kill_after`` offloaded frames (its open fragment with it):
+    the edge re-processes what no stored fragment holds, from the last stored one's pose; at
+    ``SMALL_FRAMES - 2`` the stream ends while that handover is under way."""
+    edge, cloud = _run_edge(small_scene, tmp_path, kill_after_packets=kill_after)
+    _check_stream(cloud, SMALL_FRAMES)
+    st = edge.stats()
+    assert st["offload_fallbacks"] == 1 and st["frames_replayed"] > 0, st
+    assert st["fragments_unacked"] == 0 and st["replay_kept"] == 0
+    assert all(np.all(np.isfinite(f.T_frag_cam)) for f in cloud.store.values())
+
+
+def test_progress_names_the_packets_each_fragment_holds() -> None:
+    cfg = SyntheticConfig.from_preset("room", frames=12, laps=0.2, width=160, height=120, fps_hz=10.0)
+    from edge_node.offload import encode_frame
+
+    got: list[Fragment] = []
+    params = EdgeParams(fragment_frames=4)
+    w = OffloadWorkers(params, got.append, logging.getLogger("t"))
+    outs = []
+    for i, frame in enumerate(SyntheticSource(cfg)):
+        pkt = encode_frame(frame, "edge0", i, session=3, fragment_seq_start=7 if i == 0 else None)
+        outs.append(w.handle(pkt))
+    progress = [o for o in outs if isinstance(o, OffloadProgress)]
+    assert [(p.fragment_seq, p.packets_before) for p in progress] == [(7, 4), (8, 8)]
+    for p, frag in zip(progress, got, strict=True):
+        assert frag.frame_indices.tolist() == list(range(p.packets_before - 4, p.packets_before))
+        assert np.allclose(p.T_edge_cam_last, frag.T_edge_frag @ frag.T_frag_cam[-1])
+        assert p.session == 3 and p.edge_id == "edge0"
+    assert decode(encode(progress[0]), OffloadProgress) == progress[0]
+
+
+# --- the real services as processes ------------------------------------------------------------
 
 
 def _ate(bench: Bench, scene_dir: Path) -> float:
@@ -20,6 +285,7 @@ def _ate(bench: Bench, scene_dir: Path) -> float:
     return ate(ts, T, tg, G).ate_rmse_m
 
 
+@pytest.mark.integration
 def test_everything_offloaded_to_the_cloud(scene: Path, tmp_path: Path) -> None:  # noqa: F811
     bench = Bench(scene, tmp_path)
     bench.settings.scheduler.fixed_placement = "cloud"
@@ -37,6 +303,7 @@ def test_everything_offloaded_to_the_cloud(scene: Path, tmp_path: Path) -> None:
         bench.close()
 
 
+@pytest.mark.integration
 def test_live_switch_cloud_then_local(scene: Path, tmp_path: Path) -> None:  # noqa: F811
     """Start offloaded; the scheduler dies, the edges fall back to local fusion mid-sequence."""
     bench = Bench(scene, tmp_path)
@@ -66,6 +333,7 @@ def test_live_switch_cloud_then_local(scene: Path, tmp_path: Path) -> None:  # n
         bench.close()
 
 
+@pytest.mark.integration
 def test_live_switch_peer_then_local(scene: Path, tmp_path: Path) -> None:  # noqa: F811
     """edge0 offloads to edge1 (which fuses its own frames too and relays edge0's fragments);
     the scheduler dies, edge0 falls back to local mid-sequence: every frame once, in order."""

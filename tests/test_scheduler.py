@@ -10,6 +10,7 @@ import itertools
 import math
 import random
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -653,9 +654,10 @@ def cloud_costing(cost: float, *, unix_s: float, **changes: object) -> TargetObs
     return target
 
 
-def test_hysteresis_no_flap_then_switch_then_dwell() -> None:
+def test_hysteresis_no_flap_then_sustained_switch_then_backed_off_dwell() -> None:
     local_cost = evaluate_option(HYST_EDGE, LOCAL, None, Weights()).cost
-    sched = Scheduler(stale_after_s=100.0)
+    # No smoothing here: the costs given are the costs decided on (smoothing is tested below).
+    sched = Scheduler(stale_after_s=100.0, smoothing_tau_s=0.0, sustain_s=1.0)
     sched.update_edge(HYST_EDGE)
     sched.update_target(cloud_costing(0.8 * local_cost, unix_s=100.0))
     first = sched.decide(100.0)["e1"]
@@ -673,19 +675,34 @@ def test_hysteresis_no_flap_then_switch_then_dwell() -> None:
         assert decision.held_since_s == 100.0
     assert "not more than 15% cheaper" in decision.reason
 
-    # Cloud 1.3× local: local is 1 − 1/1.3 = 23 % cheaper and the cloud was held 12 s → switch.
+    # Cloud 1.3× local: local is 1 − 1/1.3 = 23 % cheaper, but only just seen: held ...
     sched.update_target(cloud_costing(1.3 * local_cost, unix_s=112.0))
-    switched = sched.decide(112.0)["e1"]
+    held = sched.decide(112.0)["e1"]
+    assert held.placement == CLOUD and "not sustained" in held.reason
+    # ... and after sustain_s = 1 s of the same advantage, switched.
+    sched.update_target(cloud_costing(1.3 * local_cost, unix_s=113.0))
+    switched = sched.decide(113.0)["e1"]
     assert switched.placement == LOCAL and switched.changed and "cheaper" in switched.reason
-    assert switched.dvfs is not None and switched.held_since_s == 112.0
+    assert switched.dvfs is not None and switched.held_since_s == 113.0
+    assert sched.dwell_s("e1") == 2.0  # a first switch: the dwell is min_dwell_s
 
     # The cloud becomes much cheaper 0.5 s later: local is held (dwell 2 s not reached) ...
-    sched.update_target(cloud_costing(0.5 * local_cost, unix_s=112.5))
-    held = sched.decide(112.5)["e1"]
+    sched.update_target(cloud_costing(0.5 * local_cost, unix_s=113.5))
+    held = sched.decide(113.5)["e1"]
     assert held.placement == LOCAL and not held.changed and "dwell" in held.reason
-    # ... and once 2 s have passed, it switches.
-    sched.update_target(cloud_costing(0.5 * local_cost, unix_s=114.0))
-    assert sched.decide(114.0)["e1"].placement == CLOUD
+    # ... and once 2 s have passed (the advantage lasted 1.5 s), it switches back ...
+    sched.update_target(cloud_costing(0.5 * local_cost, unix_s=115.0))
+    back = sched.decide(115.0)["e1"]
+    assert back.placement == CLOUD and back.changed
+    # ... which is a switch-back within the flap window: the dwell doubles to 4 s.
+    assert sched.dwell_s("e1") == 4.0 and sched.switch_backs == 1
+    for now in (116.0, 117.0, 118.5):
+        sched.update_target(cloud_costing(1.3 * local_cost, unix_s=now))
+        d = sched.decide(now)["e1"]
+        assert d.placement == CLOUD and "dwell" in d.reason, (now, d.reason)
+    sched.update_target(cloud_costing(1.3 * local_cost, unix_s=119.0))
+    assert sched.decide(119.0)["e1"].placement == LOCAL
+    assert sched.dwell_s("e1") == 8.0 and sched.switches == 3
 
 
 def test_infeasible_current_switches_at_once() -> None:
@@ -806,3 +823,166 @@ def test_overloaded_target_taken_only_when_closer_to_keeping_up() -> None:
         sched.update_edge(edge)
         sched.update_target(make_target(load_fps=load_fps))
         assert sched.decide(100.0)["e1"].placement == expect, load_fps
+
+
+# --- synthetic telemetry sequences: noise around a tie, step changes ----------------------------
+
+
+def _tie_cloud_t_exec_s(edge: EdgeObservation, target: TargetObservation) -> float:
+    """The cloud execution time at which offloading ``edge`` costs exactly what local does
+    (cost is linear in the target's t_exec: slope α + β·P_active of the target)."""
+    local = evaluate_option(edge, LOCAL, None, Weights()).cost
+    at0 = evaluate_option(edge, CLOUD, dataclasses.replace(target, t_exec_s_per_frame=0.0), Weights()).cost
+    return (local - at0) / (1.0 + target.profile.p_active_w)
+
+
+def _simulate(
+    sched: Scheduler,
+    seconds: float,
+    *,
+    seed: int,
+    noise: float,
+    link_bps: Callable[[float], float] = lambda t: 100e6,
+    cloud_until_s: float = math.inf,
+    self_load: float = 0.1,
+) -> list[tuple[float, str]]:
+    """Drive ``sched`` with 1 Hz telemetry of one edge and one cloud whose measured times are
+    log-normally noisy (σ = ``noise``) around a tie, the node that runs the edge's frames
+    measuring ``self_load`` slower (its own load). Decisions every 0.5 s; returns the
+    placements decided, as (time, placement) for each change."""
+    rng = random.Random(seed)
+    edge0 = make_edge(t_exec_local_s=0.06, frame_bytes_offload=50_000)
+    cloud0 = make_target(load_fps=0.0)
+    t_tie = _tie_cloud_t_exec_s(edge0, cloud0)
+    assert 0.0 < t_tie < 0.09
+    placement = None
+    changes: list[tuple[float, str]] = []
+    t = 100.0
+    while t < 100.0 + seconds:
+        if abs(t - round(t)) < 1e-9:  # a telemetry sample from each node every second
+            busy_local = 1.0 + (self_load if placement == LOCAL else 0.0)
+            busy_cloud = 1.0 + (self_load if placement == CLOUD else 0.0)
+            sched.update_edge(
+                dataclasses.replace(
+                    edge0,
+                    t_exec_local_s=0.06 * busy_local * rng.lognormvariate(0.0, noise),
+                    link_rate_bps=link_bps(t - 100.0) * rng.lognormvariate(0.0, noise / 3),
+                    unix_s=t,
+                )
+            )
+            if t - 100.0 < cloud_until_s:
+                sched.update_target(
+                    dataclasses.replace(
+                        cloud0,
+                        t_exec_s_per_frame=t_tie * busy_cloud * rng.lognormvariate(0.0, noise),
+                        unix_s=t,
+                    )
+                )
+            elif t - 100.0 - cloud_until_s < 0.5:
+                sched.remove_target(cloud0.target_id)  # its liveliness token went away
+        d = sched.decide(t)["e1"]
+        if d.placement != placement:
+            changes.append((t - 100.0, d.placement))
+            placement = d.placement
+        t = round(t + 0.5, 6)
+    return changes
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_noise_around_a_tie_does_not_flap(seed: int) -> None:
+    # Measured times swing ±30 % (σ of the log) every second around a cost tie, and the node in
+    # use measures 10 % slower: five minutes of that must not move the edge more than twice.
+    changes = _simulate(Scheduler(stale_after_s=5.0), 300.0, seed=seed, noise=0.3)
+    assert len(changes) - 1 <= 2, changes
+
+
+def test_a_link_drop_is_acted_on_within_a_second_once() -> None:
+    # The edge offloads (the cloud clearly cheaper) until its link falls from 100 to 2 Mbit/s at
+    # t = 60.25 s: 50 kB frames then take 0.2 s on the uplink, two frame periods. The next
+    # telemetry (t = 61) shows it and the decision at 61 moves the edge to local, once.
+    sched = Scheduler(stale_after_s=5.0)
+    with_noise = dict(seed=1, noise=0.15, self_load=0.0)
+    changes = _simulate(sched, 120.0, link_bps=lambda t: 100e6 if t < 60.25 else 2e6, **with_noise)
+    assert changes[-1][1] == LOCAL and changes[-1][0] - 60.25 <= 1.0, changes
+    assert [p for _, p in changes if _ >= 60.25] == [LOCAL], changes
+
+
+def test_the_cloud_going_away_is_acted_on_at_once() -> None:
+    sched = Scheduler(stale_after_s=5.0)
+    changes = _simulate(
+        sched, 60.0, link_bps=lambda t: 100e6, cloud_until_s=30.0, seed=2, noise=0.15, self_load=0.0
+    )
+    gone = [c for c in changes if c[0] >= 30.0]
+    assert gone == [(30.0, LOCAL)] or (gone and gone[0][1] == LOCAL and gone[0][0] - 30.0 <= 0.5), changes
+    assert len(gone) == 1, changes
+
+
+def test_smoothing_averages_noise_and_follows_a_step_at_once() -> None:
+    sched = Scheduler(stale_after_s=100.0, smoothing_tau_s=2.0, step_ratio=3.0)
+    sched.update_edge(make_edge(t_exec_local_s=0.10, unix_s=100.0))
+    sched.update_edge(make_edge(t_exec_local_s=0.20, unix_s=101.0))
+    # EWMA weight 1 − e^(−1/2) = 0.3935: 0.10 + 0.3935·0.10 = 0.1393 s.
+    assert sched.edges["e1"].t_exec_local_s == pytest.approx(0.10 + (1 - math.exp(-0.5)) * 0.10)
+    # A 50× drop of the link rate is a step, not noise: taken as is.
+    sched.update_edge(make_edge(t_exec_local_s=0.14, link_rate_bps=0.2e6, unix_s=102.0))
+    assert sched.edges["e1"].link_rate_bps == 0.2e6
+    with pytest.raises(PolicyError, match="step_ratio"):
+        Scheduler(step_ratio=1.0)
+    with pytest.raises(PolicyError, match="max_dwell_s"):
+        Scheduler(min_dwell_s=5.0, max_dwell_s=1.0)
+
+
+def test_scheduler_service_forgets_a_node_whose_liveliness_goes() -> None:
+    import zenoh
+
+    from proto import Keys
+    from services.config import Settings
+    from services.scheduler_service import SchedulerNode
+
+    class Sample:
+        def __init__(self, key: str, kind: zenoh.SampleKind) -> None:
+            self.key_expr, self.kind = key, kind
+
+    node = SchedulerNode(Settings())
+    node.policy.update_target(make_target("cloud"))
+    node.policy.update_edge(make_edge("e1"))
+    keys = Keys(node.settings.site)
+    node._on_liveliness(Sample(keys.alive("cloud"), zenoh.SampleKind.PUT))  # a node coming up
+    assert "cloud" in node.policy.targets and not node._decide_now.is_set()
+    node._on_liveliness(Sample(keys.alive("cloud"), zenoh.SampleKind.DELETE))
+    # Forgotten at once, and a decision is due now (made by the decision thread, not Zenoh's).
+    assert node.policy.targets == {} and node._decide_now.is_set() and node.nodes_lost == 1
+    assert node.policy.decide(100.0)["e1"].placement == LOCAL
+
+
+def test_eight_overloaded_edges_sharing_a_small_cloud_and_peers_do_not_flap() -> None:
+    # The overload regime of the 8-edge test: nothing keeps up (local 1.1 s per 0.1 s frame),
+    # the cloud slows with every edge on it (0.11 s × (1 + 0.3·n)) and has room for less than
+    # one 10 fps edge, every edge is a peer whose spare rate flips with its own placement, and
+    # every time is noisy. Five minutes must cost a handful of switches, not hundreds.
+    rng = random.Random(0)
+    sched = Scheduler(stale_after_s=5.0)
+    ids = [f"e{i}" for i in range(8)]
+    placement: dict[str, str | None] = dict.fromkeys(ids)
+    changes = 0
+    t = 100.0
+    while t < 400.0:
+        if abs(t - round(t)) < 1e-9:
+            on_cloud = sum(1 for p in placement.values() if p == CLOUD)
+            cloud_s = 0.11 * (1 + 0.3 * on_cloud) * rng.lognormvariate(0.0, 0.3)
+            sched.update_target(
+                make_target("c", capacity_fps=1 / cloud_s, load_fps=0.0, t_exec_s_per_frame=cloud_s, unix_s=t)
+            )
+            for e in ids:
+                local_s = 1.1 * rng.lognormvariate(0.0, 0.2)
+                sched.update_edge(make_edge(e, t_exec_local_s=local_s, unix_s=t))
+                own = 10.0 if placement[e] == LOCAL else 0.0
+                peer = make_target(
+                    e, "peer", profile=EDGE_PROFILE, capacity_fps=1 / local_s, load_fps=own, unix_s=t
+                )
+                sched.update_target(dataclasses.replace(peer, t_exec_s_per_frame=local_s))
+        for e, d in sched.decide(t).items():
+            changes += placement[e] is not None and d.placement != placement[e]
+            placement[e] = d.placement
+        t = round(t + 0.5, 6)
+    assert changes <= 16, changes  # the policy before smoothing and back-off: 843
