@@ -1,0 +1,43 @@
+"""bench/cloud_offline.py: make fragments per edge, replay them in live order, measure."""
+
+from __future__ import annotations
+
+import pickle
+
+import pytest
+
+from bench.cloud_offline import OfflineError, evaluate_fragments, load_fragments, make_fragments
+from edge_node.pipeline import EdgeParams
+from edge_node.sources import write_tum_folder
+from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    src = SyntheticSource(SyntheticConfig.from_preset("room", frames=40, laps=2.0, width=160, height=120))
+    out = tmp_path_factory.mktemp("offline") / "room"
+    write_tum_folder(out, src, fps_hz=src.fps_hz, gt_mesh=src.visible_mesh())
+    return out
+
+
+def test_fragments_replay_round_robin_and_are_measured(scene, tmp_path) -> None:
+    data = make_fragments(str(scene), 2, EdgeParams(fragment_frames=5))
+    assert data["parts"] == [(0, 20), (20, 40)]
+    assert [len(f) for f in data["fragments"].values()] == [4, 4]
+    path = tmp_path / "frags.pkl"
+    path.write_bytes(pickle.dumps(data))
+    frags = load_fragments(path)
+    # A live run delivers the edges' fragments interleaved, not one edge after the other.
+    assert [(f.edge_id, f.seq) for f in frags[:4]] == [("edge0", 0), ("edge1", 0), ("edge0", 1), ("edge1", 1)]
+    res = evaluate_fragments(frags, scene, fscore=False)
+    assert set(res["ate_raw_odometry_per_edge_m"]) == {"edge0", "edge1"}
+    assert res["fragments"] == 8
+    # Each edge circles the room once: they overlap, so the second joins the first.
+    assert res["joined"] == {"edge0": True, "edge1": True}
+    assert res["ate_m"] < 0.05
+    assert res["loops"]["verified"] >= res["loops"]["accepted"] >= 1
+
+
+def test_missing_fragment_file_is_an_error(tmp_path) -> None:
+    with pytest.raises(OfflineError, match="does not exist"):
+        load_fragments(tmp_path / "nothing.pkl")
