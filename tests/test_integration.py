@@ -80,7 +80,8 @@ def _inject_bad_fragments(port: int, stop: threading.Event, sent: list[str]) -> 
 
 
 def _viewer_during_run(port: int, stop: threading.Event, out: dict, tmp: Path) -> None:
-    """Start `edgerecon view` against the running system; screenshot it once it shows a mesh."""
+    """Start `edgerecon view` against the running system; screenshot it once its mesh holds half
+    of the run's fragments (or at the end of the run)."""
     http = free_port()
     exe = chromium()
     proc = subprocess.Popen(
@@ -109,8 +110,12 @@ def _viewer_during_run(port: int, stop: threading.Event, out: dict, tmp: Path) -
                 out["viewer_rc"] = proc.returncode
                 return
             mesh = state.get("mesh") or {}
-            if (mesh.get("triangles") or 0) > 0:
+            if (mesh.get("triangles") or 0) > 0 and "mesh_seen_unix_s" not in out:
                 out["mesh_seen_unix_s"] = time.time()
+            # The picture is taken of a mesh with half of the run's 12 fragments in it (or the
+            # last one the run served): the first mesh may hold a single fragment.
+            fused = (state.get("cloud") or {}).get("fragments_fused") or 0
+            if "mesh_seen_unix_s" in out and (fused >= 6 or stop.is_set()):
                 break
             time.sleep(0.5)
         if "mesh_seen_unix_s" not in out or exe is None:
