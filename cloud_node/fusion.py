@@ -435,22 +435,27 @@ class CloudFusion:
         ``budget_s`` is spent (None: all). Returns how many were re-fused."""
         if not self._refuse_pending or self.world is None:
             return 0
-        world = [
-            r for e in self.edges.values() if e.joined for r in e.fragments.values() if r.T_fused is not None
-        ]
-        if budget_s is None and len(self._refuse_pending) > 0.5 * len(world):
-            # Most of the map moved (a long overload with few loops verified): fusing every
-            # fragment once at its optimised pose costs half of taking each out and back in.
-            self.world.clear()
-            for rec in world:
-                assert rec.T_world_frag is not None
-                self.world.fuse(rec.blocks, rec.T_world_frag)
-                rec.T_fused = rec.T_world_frag.copy()
-            done = len(self._refuse_pending)
-            self._refuse_pending.clear()
-            self.refused += done
-            self.rebuilds += 1
-            return done
+        if budget_s is None:  # (the budgeted call runs every turn of the cloud's loop: keep it cheap)
+            world = [
+                r
+                for e in self.edges.values()
+                if e.joined
+                for r in e.fragments.values()
+                if r.T_fused is not None
+            ]
+            if len(self._refuse_pending) > 0.5 * len(world):
+                # Most of the map moved (a long overload with few loops verified): fusing every
+                # fragment once at its optimised pose costs half of taking each out and back in.
+                self.world.clear()
+                for rec in world:
+                    assert rec.T_world_frag is not None
+                    self.world.fuse(rec.blocks, rec.T_world_frag)
+                    rec.T_fused = rec.T_world_frag.copy()
+                done = len(self._refuse_pending)
+                self._refuse_pending.clear()
+                self.refused += done
+                self.rebuilds += 1
+                return done
         t0 = time.perf_counter()
         done = 0
         for key in sorted(self._refuse_pending, key=self._refuse_pending.__getitem__, reverse=True):
