@@ -107,10 +107,9 @@ services:
     environment:
       <<: *common-env
       EDGERECON_ZENOH__CONNECT: '["tcp/router-cloud:7447"]'
-      # The bench's edges fuse locally by default: with the scheduler free, a stream that ends
-      # while its placement switches can be left without its final fragment (a known race, being
-      # fixed). Set FIXED_PLACEMENT=cloud or peer:edge0 to pin another placement.
-      EDGERECON_SCHEDULER__FIXED_PLACEMENT: ${FIXED_PLACEMENT:-local}
+      # The scheduler decides every edge's placement (local, peer:<edge> or cloud) by default.
+      # FIXED_PLACEMENT=local, cloud or peer:edge0 pins one placement for every edge instead.
+      EDGERECON_SCHEDULER__FIXED_PLACEMENT: ${FIXED_PLACEMENT:-}
     networks: [cloud-net]
     depends_on:
       router-cloud:

@@ -160,8 +160,15 @@ class SchedulerSection(BaseModel):
     fixed_placement: str | None = Field(
         None,
         pattern=r"^(local|cloud|peer:[A-Za-z0-9_-]{1,64})$",
-        description="publish this placement for every edge instead of deciding (fixed-placement runs)",
+        description="publish this placement for every edge instead of deciding (fixed-placement runs);"
+        " empty means decide",
     )
+
+    @field_validator("fixed_placement", mode="before")
+    @classmethod
+    def _empty_is_free(cls, v: object) -> object:
+        # docker-compose passes ${FIXED_PLACEMENT:-} as an empty string when it is unset.
+        return None if isinstance(v, str) and not v.strip() else v
 
 
 class SealingSection(BaseModel):
