@@ -19,16 +19,26 @@ Figures of one run:
 
 - ``seconds`` (makespan): the slowest camera edge's time from its first frame until its last
   frame was processed (for offloaded frames, until the peer or cloud closed the session);
-- energy: a camera edge spends ``P_idle·(makespan − T_exec) + P_active·T_exec + radio·bytes``
-  (``T_exec`` measured, throttle stalls included: a slow device is busy that long); a node that
+- energy: a camera edge spends ``P_idle·(makespan − T_exec) + P_active·T_exec + radio·bytes``.
+  ``T_exec`` is measured as the CPU time of the node's compute thread (``time.thread_time``
+  around each frame's tracking and fusion, encoding, serving a peer's frame), divided by the
+  node's ``cpu_share`` (a throttled device is busy ``1/share`` times as long), not as wall
+  time: all the emulated nodes share this host's two cores, and a frame's wall time grows with
+  whatever else holds the cores at that moment (40 frames of the 160×120 room: 1.2 s of thread
+  CPU alone and beside two busy loops, while the wall time went from 1.7 s to 4.0 s), which
+  made the cloud worker's energy differ by a third between two runs that offloaded the same
+  frames (22.7 J and 30.4 J, weak-edge-fast-link, fixed cloud and scheduled).
+  Open3D's TBB helper threads are not in the figure (about 0.3 of this pipeline's CPU here),
+  alike for every node and placement; the wall time is kept in the details file; a node that
   only serves others (the peer, the cloud) is counted for its work, ``P_active·T_busy +
   radio·bytes`` — its idle power is paid in every placement alike and is not this run's cost,
   as in the scheduler's cost model (the cloud: its offload worker's time; its fusion of fragments
   into the map is the same work in every placement and is reported beside, in the details file);
-  ``energy_j`` is the sum, ``edp_js = energy_j · makespan``;
+  ``energy_j`` is the sum, ``edp_js = energy_j · makespan`` (the makespan is wall time);
 - ``frame_ms_p50/p95``: the worst camera edge's per-frame time on the edge: track + fuse when
   local, encode + uplink transfer when offloaded (the remote fusion is not in it);
-- ``bytes``: every byte the edges put on the wire (frames, fragments, relays, resends);
+- ``bytes``: every byte the edges put on the wire (frames, fragments, relays, resends, and the
+  32 KiB probe per emulated link each camera edge sends at start to measure it);
 - ``ate_rmse_m``, ``rmse_m`` and ``fscore`` (5 cm): ``services.evaluate`` against the synthetic
   scene's ground truth.
 """
@@ -124,9 +134,12 @@ SCENARIOS: dict[str, Scenario] = {
     for s in (
         Scenario(
             "weak-edge-fast-link",
-            "a Jetson-class camera at half the host's speed on 100 Mbit/s; an idle laptop peer",
+            "a Jetson-class camera at half the host's speed on 100 Mbit/s, 320x240 frames (its own "
+            "tracking and fusion take longer than the camera's 0.1 s); an idle laptop peer",
             (EdgeSpec("jetson-orin-nano", cpu_share=0.5), EdgeSpec("laptop-cpu", camera=False)),
             peer="edge1",
+            width=320,
+            height=240,
         ),
         Scenario(
             "strong-edge-slow-link",
@@ -139,12 +152,15 @@ SCENARIOS: dict[str, Scenario] = {
         ),
         Scenario(
             "low-battery",
-            "a Jetson-class camera at 15 % battery, 0.6 of the host's speed, 50 Mbit/s; an idle laptop peer",
+            "a Jetson-class camera at 15 % battery, 0.6 of the host's speed, 50 Mbit/s, 320x240 "
+            "frames; an idle laptop peer",
             (
                 EdgeSpec("jetson-orin-nano", cpu_share=0.6, link_bps=50e6, battery_pct=15.0),
                 EdgeSpec("laptop-cpu", camera=False),
             ),
             peer="edge1",
+            width=320,
+            height=240,
         ),
         Scenario(
             "two-edges-one-idle-peer",
@@ -159,13 +175,17 @@ SCENARIOS: dict[str, Scenario] = {
         ),
         Scenario(
             "link-drops-mid-run",
-            "a Jetson-class camera at 0.3 of the host's speed; its 100 Mbit/s uplink falls to 2 Mbit/s "
-            "halfway; the laptop peer is behind the same uplink",
+            "a Jetson-class camera at half the host's speed, 320x240 frames; its 100 Mbit/s uplink "
+            "falls to 2 Mbit/s halfway (a frame packet is about 76 kB: 2 Mbit/s carries about 3 of "
+            "the camera's 10 a second); a laptop peer on the camera's 100 Mbit/s local network, "
+            "with its own 100 Mbit/s uplink, which does not drop",
             (
-                EdgeSpec("jetson-orin-nano", cpu_share=0.3, link_drop=(0.5, 2e6)),
+                EdgeSpec("jetson-orin-nano", cpu_share=0.5, link_drop=(0.5, 2e6), lan_bps=100e6),
                 EdgeSpec("laptop-cpu", camera=False),
             ),
             peer="edge1",
+            width=320,
+            height=240,
             static=False,
         ),
     )
@@ -263,9 +283,12 @@ def row_from_report(report: dict[str, Any], placement: str, cameras: list[str]) 
     # them, so it is reported beside, not compared (its time varies with the pose-graph's
     # re-fusions, not with the placement).
     energy["cloud"] = cloud_prof.p_active_w * float(cloud.get("offload_busy_s") or 0.0)
-    map_j = cloud_prof.p_active_w * max(
-        0.0, float(cloud.get("busy_s") or 0.0) - float(cloud.get("offload_busy_s") or 0.0)
-    )
+    # (cloud busy_s is wall time and includes the offload worker's wall time, given apart as
+    # offload_wall_busy_s; wall time on a shared host, so for scale only.)
+    offload_wall_s = cloud.get("offload_wall_busy_s")
+    if offload_wall_s is None:  # a report from before offload_wall_busy_s
+        offload_wall_s = cloud.get("offload_busy_s")
+    map_j = cloud_prof.p_active_w * max(0.0, float(cloud.get("busy_s") or 0.0) - float(offload_wall_s or 0.0))
     total_j = sum(energy.values())
     acc = report.get("accuracy") or {}
     row = {
@@ -292,7 +315,10 @@ def row_from_report(report: dict[str, Any], placement: str, cameras: list[str]) 
         "scheduler_changes": sched.get("placement_changes"),
         "fragments_fused": cloud.get("fragments_fused"),
         "cloud_map_fusion_j_not_compared": map_j,
-        "energy_source": "modelled (no RAPL on this machine)",
+        "t_exec_wall_s": {e: per_edge[e]["energy_model"].get("t_exec_wall_s") for e in per_edge},
+        "t_exec_cpu_s": {e: per_edge[e]["energy_model"]["t_exec_s"] for e in per_edge},
+        "cloud_offload_cpu_s": cloud.get("offload_busy_s"),
+        "energy_source": "modelled (no RAPL on this machine); T_exec = thread CPU time",
     }
     return _Run(row, details)
 

@@ -29,6 +29,9 @@ every payload through a token bucket (:class:`LinkShaper`), so the measured link
 emulated one; ``cpu_share`` stretches every stretch of compute by a sleep of
 ``busy·(1 − share)/share`` (a duty-cycle throttle: the process computes at full speed for a
 ``share`` of the wall time), and ``cpu_affinity`` pins the process with ``os.sched_setaffinity``.
+The energy model's execution time is the compute thread's CPU time divided by ``share`` (what
+the slower device would be busy), not the wall time, which on a shared host also counts the
+other processes that held the cores meanwhile.
 """
 
 from __future__ import annotations
@@ -68,7 +71,7 @@ from services.offload_worker import OffloadWorkers
 from services.outbox import Outbox
 from services.runtime import BLOCK, Node, cpu_load
 
-# Size of the local-network probe an edge sends once at start (large enough to be timed).
+# Size of the link probes an edge sends once at start (large enough to be timed).
 PROBE_BYTES = 32 * 1024
 # How often an offload session's end is re-sent while the target has not answered.
 END_RESEND_S = 3.0
@@ -221,6 +224,9 @@ class EdgeNode(Node):
         sl = settings.sealing
         self.seal_key = load_key(sl.key_file) if sl.enabled and sl.key_file is not None else None
         self.seal_s = 0.0  # time spent sealing and opening payloads (E_security = P_active * T)
+        # Thread CPU seconds of this device's compute (local frames, encoding, frames served as a
+        # peer, sealing), each divided by cpu_share: T_exec of the energy model (see stats()).
+        self.exec_cpu_s = 0.0
         self.bytes_sealed = 0
         self._lock = threading.Lock()
         self.outbox = Outbox(es.outbox_memory_bytes, es.spill_dir / es.id)
@@ -295,9 +301,10 @@ class EdgeNode(Node):
         """The payload sealed for ``key`` when sealing is on (bound to the key expression)."""
         if self.seal_key is None:
             return payload
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         out = seal(payload, self.seal_key, key.encode())
         self.seal_s += time.perf_counter() - t0
+        self.exec_cpu_s += (time.thread_time() - c0) / self.throttle.share
         self.bytes_sealed += len(payload)
         return out
 
@@ -305,9 +312,10 @@ class EdgeNode(Node):
         """Inverse of :meth:`_seal`; raises ``SealingError`` (a ProtoError) for what does not open."""
         if self.seal_key is None:
             return data
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         out = open_sealed(data, self.seal_key, key.encode())
         self.seal_s += time.perf_counter() - t0
+        self.exec_cpu_s += (time.thread_time() - c0) / self.throttle.share
         return out
 
     def _put(self, key: str, payload: bytes, *, lan: bool = False) -> float:
@@ -338,6 +346,17 @@ class EdgeNode(Node):
                     self._rate_samples = [*self._rate_samples[-4:], rate]
                     self.link_rate_bps = float(np.median(self._rate_samples))
         return dt
+
+    def _probe_links(self) -> None:
+        """One probe over each link: the uplink, and the local network when it is emulated apart.
+
+        Sent before the first telemetry, so that the scheduler's first decision uses measured
+        rates, not a default: an edge that starts local behind a slow uplink it has not measured
+        would fuse a whole fragment before its first transfer told anyone otherwise.
+        """
+        self._put(self.keys.peer_probe(self.node_id), bytes(PROBE_BYTES))
+        if self.lan_shaper is not None:
+            self._put(self.keys.peer_probe(self.node_id), bytes(PROBE_BYTES), lan=True)
 
     # -- messages in -------------------------------------------------------------------------
     def _on_ack(self, sample: zenoh.Sample) -> None:
@@ -478,9 +497,10 @@ class EdgeNode(Node):
                 return served
             served = True
             done = self.peer_workers.handle(msg)
-            busy_s = self.peer_workers.last_busy_s  # compute only: relaying is radio time
+            busy_s = self.peer_workers.last_wall_busy_s  # compute only: relaying is radio time
             stall_s = self.throttle.after(busy_s)
             self.peer_ms.append((busy_s + stall_s) * 1e3)
+            self.exec_cpu_s += self.peer_workers.last_busy_s / self.throttle.share
             if done is not None:
                 assert self.session is not None
                 self.session.put(
@@ -685,7 +705,7 @@ class EdgeNode(Node):
         return self._put(key, self._seal(key, payload), lan=self.mode != "cloud")
 
     def _offload(self, frame: Any) -> None:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         pkt = encode_frame(
             frame,
             self.node_id,
@@ -694,6 +714,7 @@ class EdgeNode(Node):
             fragment_seq_start=self._pending_seq_start,
         )
         payload = encode(pkt, limits=self.limits)
+        self.exec_cpu_s += (time.thread_time() - c0) / self.throttle.share
         self.throttle.after(time.perf_counter() - t0)
         t_encode_ms = (time.perf_counter() - t0) * 1e3
         self._pending_seq_start = None
@@ -709,8 +730,9 @@ class EdgeNode(Node):
         self.frame_latency_ms.append(t_encode_ms + t_tx_ms)
 
     def _local(self, frame: Any) -> None:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         frags = self.pipeline.process(frame)
+        self.exec_cpu_s += (time.thread_time() - c0) / self.throttle.share
         self.throttle.after(time.perf_counter() - t0)
         dt_ms = (time.perf_counter() - t0) * 1e3
         self.local_ms.append(dt_ms)
@@ -826,15 +848,14 @@ class EdgeNode(Node):
             s.declare_subscriber(self.keys.peer_frames_for(self.node_id), self._on_peer_frames),
             s.liveliness().declare_subscriber(self.keys.alive_all(), self._on_liveliness),
         ]
-        self.every(self.settings.telemetry_interval_s, self._telemetry)
-        self.every(min(0.5, self.settings.edge.ack_timeout_s / 2), self._resend_due)
         self.t_run_start = time.time()
         for shaper in (self.shaper, self.lan_shaper):
             if shaper is not None:
                 shaper.start()
         if not self.settings.edge.serve_only:
-            # One probe over the local network, so that a peer's link is measured before use.
-            self._put(self.keys.peer_probe(self.node_id), bytes(PROBE_BYTES), lan=True)
+            self._probe_links()
+        self.every(self.settings.telemetry_interval_s, self._telemetry)
+        self.every(min(0.5, self.settings.edge.ack_timeout_s / 2), self._resend_due)
         period = 1.0 / self.source.fps_hz if self.settings.edge.realtime else 0.0
         for frame in [] if self.settings.edge.serve_only else self.source:
             if self.stop.is_set():
@@ -909,7 +930,12 @@ class EdgeNode(Node):
         st = self.pipeline.stats
         end = self.t_run_end or time.time()
         wall_s = max(1e-9, end - self.t_run_start)
-        t_exec_s = (sum(self.local_ms) + sum(self.offload_ms) + sum(self.peer_ms)) / 1e3 + self.seal_s
+        # T_exec is CPU time, not wall time: several emulated devices share this host's cores, and
+        # a stretch of compute's wall time grows with whatever else runs at the same moment (see
+        # services.offload_worker). The wall figure (throttle stalls included) is kept beside.
+        t_exec_wall_s = (sum(self.local_ms) + sum(self.offload_ms) + sum(self.peer_ms)) / 1e3 + self.seal_s
+        # (Not capped at wall_s: an idle peer's own run ends at once, its serving goes on after.)
+        t_exec_s = self.exec_cpu_s
         t_idle_s = max(0.0, wall_s - t_exec_s)
         d = self.device
         energy_j = d.p_idle_w * t_idle_s + d.p_active_w * t_exec_s + d.radio_j_per_byte * self.bytes_sent
@@ -984,6 +1010,8 @@ class EdgeNode(Node):
                 "p_active_w": d.p_active_w,
                 "radio_j_per_byte": d.radio_j_per_byte,
                 "t_exec_s": t_exec_s,
+                "t_exec_clock": "thread CPU time / cpu_share",
+                "t_exec_wall_s": t_exec_wall_s,
                 "t_idle_s": t_idle_s,
             },
             "T_edge_cam_last": self.pipeline.T_edge_cam_last.tolist(),

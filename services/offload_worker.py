@@ -14,6 +14,14 @@ point that is durable (the cloud stores a fragment before ``on_fragment`` return
 relayed fragment is durable once the cloud acks it), so that when this node goes away it can
 re-process exactly the packets that are in no stored fragment, from that pose, numbering its
 fragments on from there: no frame lost, none fused twice.
+
+Execution time for the energy model is this thread's CPU time (``time.thread_time``), not wall
+time: on a shared host the emulated nodes (edges, peer, cloud) take the same cores in turn, and
+a frame's wall time grows with whatever else runs, not with its own work (measured here: 40
+frames of the 160×120 room, 1.2 s of thread CPU alone and with two busy-loop processes beside
+it, while the wall time went from 1.7 s to 4.0 s). Open3D's TBB helper threads are not in it
+(about 0.3 of the pipeline's CPU here), the same share for every node that runs this code.
+``wall_busy_s`` keeps the wall time.
 """
 
 from __future__ import annotations
@@ -56,14 +64,17 @@ class OffloadWorkers:
         self.params = params
         self._on_fragment = on_fragment
         self._callback_s = 0.0
+        self._callback_cpu_s = 0.0
         self.log = log
         self.resume_seq = resume_seq or (lambda _edge_id: None)
         self.sessions: dict[str, OffloadSession] = {}
         self.frames_received = 0
         self.frames_rejected = 0
-        self.frame_ms: list[float] = []
-        self.busy_s = 0.0
+        self.frame_ms: list[float] = []  # wall ms per tracked-and-fused frame (latency)
+        self.busy_s = 0.0  # thread CPU seconds of decoding, tracking and fusing (energy)
         self.last_busy_s = 0.0
+        self.wall_busy_s = 0.0
+        self.last_wall_busy_s = 0.0
         # Where each origin's fragment numbering stood when its last session here closed, and
         # that close itself (a re-sent end of the same session gets the same answer).
         self._last_next_seq: dict[str, int] = {}
@@ -71,28 +82,32 @@ class OffloadWorkers:
 
     def on_fragment(self, frag: Fragment) -> None:
         """Hand a fragment on; its time (storing, fusing into the map, relaying) is not ours."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             self._on_fragment(frag)
         finally:
             self._callback_s += time.perf_counter() - t0
+            self._callback_cpu_s += time.thread_time() - c0
 
     def handle(self, msg: FramePacket | OffloadEnd) -> OffloadDone | OffloadProgress | None:
         """Process one message; returns what to send back to the origin: the ``OffloadDone`` for
         an ``OffloadEnd``, an ``OffloadProgress`` for a packet that closed a fragment, else None.
 
-        ``busy_s`` grows by the time spent decoding, tracking and fusing the frame into its
-        fragment, not by what ``on_fragment`` does with a finished fragment; ``last_busy_s``
-        is that time for this message.
+        ``busy_s`` grows by the thread CPU time spent decoding, tracking and fusing the frame
+        into its fragment (``wall_busy_s`` by the wall time), not by what ``on_fragment`` does
+        with a finished fragment; ``last_busy_s`` / ``last_wall_busy_s`` are those times for
+        this message.
         """
-        t0 = time.perf_counter()
-        cb0 = self._callback_s
+        t0, c0 = time.perf_counter(), time.thread_time()
+        cb0, cbc0 = self._callback_s, self._callback_cpu_s
         try:
             if isinstance(msg, FramePacket):
                 return self.packet(msg)
             return self.end(msg)
         finally:
-            self.last_busy_s = time.perf_counter() - t0 - (self._callback_s - cb0)
+            self.last_wall_busy_s = max(0.0, time.perf_counter() - t0 - (self._callback_s - cb0))
+            self.last_busy_s = max(0.0, time.thread_time() - c0 - (self._callback_cpu_s - cbc0))
+            self.wall_busy_s += self.last_wall_busy_s
             self.busy_s += self.last_busy_s
 
     def packet(self, pkt: FramePacket) -> OffloadProgress | None:

@@ -276,6 +276,43 @@ def test_progress_names_the_packets_each_fragment_holds() -> None:
     assert decode(encode(progress[0]), OffloadProgress) == progress[0]
 
 
+def test_busy_time_is_thread_cpu_not_wall_nor_the_fragment_callback() -> None:
+    """A frame's energy time is its CPU time: waiting (for the cores, here a sleep inside the
+    pipeline) counts in the wall time only, and the fragment callback in neither."""
+    cfg = SyntheticConfig.from_preset("room", frames=6, laps=0.1, width=160, height=120, fps_hz=10.0)
+    from edge_node.offload import encode_frame
+
+    def slow_callback(_frag: Fragment) -> None:
+        time.sleep(0.05)
+        sum(range(200_000))  # CPU spent on the fragment's way on, not on this node's fusion
+
+    w = OffloadWorkers(EdgeParams(fragment_frames=2), slow_callback, logging.getLogger("t"))
+    frames = list(SyntheticSource(cfg))
+    w.handle(encode_frame(frames[0], "edge0", 0, session=1, fragment_seq_start=0))
+    real_process = None
+    for i, frame in enumerate(frames[1:], start=1):
+        pkt = encode_frame(frame, "edge0", i, session=1)
+        sess = w.sessions["edge0"]
+        if real_process is None:
+            real_process = sess.pipeline.process
+
+            def waiting_process(f: Any, _real: Callable = real_process) -> Any:
+                time.sleep(0.1)  # off the CPU, as when another process holds the cores
+                return _real(f)
+
+            sess.pipeline.process = waiting_process  # type: ignore[method-assign]
+        c0, b0, wb0 = time.thread_time(), w.busy_s, w.wall_busy_s
+        w.handle(pkt)
+        cpu = time.thread_time() - c0
+        assert w.last_busy_s == pytest.approx(w.busy_s - b0)
+        assert w.last_wall_busy_s == pytest.approx(w.wall_busy_s - wb0)
+        assert w.last_wall_busy_s >= 0.1 + w.last_busy_s - 1e-3  # the sleep is wall time only
+        assert w.last_busy_s <= cpu + 1e-6
+    assert w.frames_received == 6
+    # The callback ran (fragments of two frames) but its CPU is not this node's busy time.
+    assert w._callback_cpu_s > 0 and w.busy_s < w.wall_busy_s - 0.5
+
+
 # --- the real services as processes ------------------------------------------------------------
 
 

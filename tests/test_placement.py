@@ -156,6 +156,11 @@ def test_bench_settings_and_targets() -> None:
     s = settings_for(sc, "scheduled", 120)
     assert s.scheduler.fixed_placement is None and s.run.edge_frames == [120, 0]
     assert s.run.edge_overrides["edge0"]["link_rate_schedule"] == [(6.0, 2e6)]  # halfway of 12 s
+    # The drop is on the camera's uplink only: the local network to the peer, and the peer's own
+    # uplink (it relays the fragments), keep their rates.
+    assert s.run.edge_overrides["edge0"]["lan_rate_limit_bps"] == 100e6
+    assert "link_rate_schedule" not in s.run.edge_overrides["edge1"]
+    assert s.run.edge_overrides["edge1"]["link_rate_limit_bps"] == 100e6
     assert settings_for(sc, "peer", 120).scheduler.fixed_placement == "peer:edge1"
     with pytest.raises(PlacementBenchError):
         settings_for(sc, "nowhere", 120)
@@ -194,6 +199,11 @@ def test_peer_placement_end_to_end_and_bench_json(tmp_path: Path) -> None:
     assert row["fscore"] > 0.6 and row["ate_rmse_m"] < 0.05, row
     json.dumps(entry, allow_nan=False)
     assert set(details["runs"][0]["energy_by_node_j"]) == {"edge0", "edge1", "cloud"}
+    # T_exec is CPU time (over the share), never more than the wall time it replaced; the peer,
+    # whose own (empty) run ended at once, is counted for the frames it served.
+    cpu, wall = details["runs"][0]["t_exec_cpu_s"], details["runs"][0]["t_exec_wall_s"]
+    assert 0 < cpu["edge1"] <= wall["edge1"] and 0 < cpu["edge0"] <= wall["edge0"]
+    assert details["runs"][0]["energy_by_node_j"]["edge1"] > 0
 
     run = tmp_path / "tiny-peer" / "peer"
     report = json.loads((run / "report.json").read_text())
@@ -238,3 +248,35 @@ def test_realtime_edge_drops_frames_when_behind(tmp_path: Path) -> None:
     node.frames_seen = 0
     assert node._pace(0.1)  # never drops
     assert node.stats()["frames_dropped"] == 0  # counted by the main loop, not by _pace
+
+
+def test_edge_measures_both_links_before_its_first_telemetry(tmp_path: Path) -> None:
+    """With the local network emulated apart, the start-up probes time the uplink as well: the
+    scheduler's first decision must not rest on a default uplink rate."""
+    from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
+    from edge_node.sources.tum import write_tum_folder
+    from services.edge import PROBE_BYTES, EdgeNode
+
+    cfg = SyntheticConfig.from_preset("room", frames=2, laps=0.05, width=80, height=60, fps_hz=10.0)
+    write_tum_folder(tmp_path / "scene", SyntheticSource(cfg), fps_hz=10.0)
+    s = Settings()
+    s.edge.dataset = str(tmp_path / "scene")
+    s.edge.spill_dir = tmp_path / "spill"
+    s.edge.link_rate_limit_bps = 2e6
+    s.edge.lan_rate_limit_bps = 100e6
+
+    class _Session:
+        def __init__(self) -> None:
+            self.puts: list[tuple[str, int]] = []
+
+        def put(self, key: str, payload: bytes, **_kw: object) -> None:
+            self.puts.append((key, len(payload)))
+
+    node = EdgeNode(s)
+    node.session = _Session()  # type: ignore[assignment]
+    assert node.link_rate_bps is None and node.lan_rate_bps is None
+    node._probe_links()
+    assert node.session.puts == [(node.keys.peer_probe(node.node_id), PROBE_BYTES)] * 2
+    assert node.link_rate_bps is not None and 0.8 * 2e6 < node.link_rate_bps < 1.3 * 2e6
+    assert node.lan_rate_bps is not None and node.lan_rate_bps > 20e6
+    assert node.bytes_sent == 2 * PROBE_BYTES
