@@ -16,14 +16,23 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import open3d as o3d
 from pydantic import BaseModel, Field
 
 from cloud_node.global_model import GlobalTSDF
-from cloud_node.loop_closure import FragmentKeypoints, LoopParams, fragment_point_cloud, verify_candidate
+from cloud_node.loop_closure import (
+    FragmentKeypoints,
+    LoopParams,
+    LoopResult,
+    fragment_point_cloud,
+    verify_candidate,
+)
 from cloud_node.place_recognition import PlaceIndex, PlaceParams
 from cloud_node.posegraph import PoseGraph, PoseGraphParams, so3_exp, so3_log
 from cloud_node.registration import (
@@ -127,6 +136,39 @@ class JoinEvent:
     seconds: float
 
 
+@dataclass
+class VerifyJob:
+    """One loop-closure candidate to verify: the slow path's unit of work.
+
+    ``kind`` "loop": ``a`` is the candidate (a world fragment), ``b`` the new world fragment.
+    ``kind`` "join": ``a`` is the world fragment, ``b`` the unjoined edge's fragment; success
+    joins b's edge. :meth:`CloudFusion.compute_job` fills ``result`` from immutable inputs only
+    (keypoints, the fragments' blocks), so it may run on another thread;
+    :meth:`CloudFusion.apply_job` puts the verdict into the map on the fusion thread.
+    """
+
+    kind: Literal["loop", "join"]
+    a: tuple[str, int]
+    b: tuple[str, int]
+    score: float
+    result: LoopResult | None = None
+    seconds: float = 0.0
+
+
+@dataclass
+class RegisterJob:
+    """Map-to-map registrations of unjoined edges against one snapshot of the world map.
+
+    Planned on the fusion thread (:meth:`CloudFusion.plan_joins` extracts the point clouds),
+    computed anywhere (:meth:`CloudFusion.compute_register`: FPFH, RANSAC, ICP, seconds on a busy
+    CPU), applied on the fusion thread (:meth:`CloudFusion.apply_register`).
+    """
+
+    target: o3d.geometry.PointCloud
+    sources: dict[str, o3d.geometry.PointCloud]
+    results: dict[str, tuple[RegistrationResult, float]] = field(default_factory=dict)
+
+
 class CloudFusion:
     def __init__(self, params: CloudParams | None = None) -> None:
         self.params = params or CloudParams()
@@ -155,6 +197,18 @@ class CloudFusion:
         # be re-fused (key -> how far they moved); see refuse_pending.
         self._refuse_pending: dict[tuple[str, int], float] = {}
         self.rebuilds = 0  # whole-world re-fusions (refuse_pending with no budget, most moved)
+        # The slow path. With ``defer_verification`` off (the default: tests, offline replays)
+        # every candidate is verified inside add_fragment, as it is found. The cloud service
+        # turns it on: add_fragment then only places, fuses and indexes the fragment and queues
+        # its candidates here, so a fragment reaches the mesh without waiting for verification,
+        # which the service runs behind it (compute_job on a worker, apply_job back here).
+        self.defer_verification = False
+        self._jobs: deque[VerifyJob] = deque()
+        self._tried_pairs: set[frozenset[tuple[str, int]]] = set()  # candidates queued or verified
+        self.loops_skipped_repeat = 0  # candidates not verified again (the pair was tried before)
+        self.verify_seconds = 0.0
+        self._newly_fused: list[tuple[str, int]] = []  # fused into the world since take_newly_fused
+        self._to_world: deque[tuple[str, int]] = deque()  # joined edges' fragments not yet fused
 
     # -- ingest ------------------------------------------------------------------------------
     def _new_grid(self) -> GlobalTSDF:
@@ -226,6 +280,7 @@ class CloudFusion:
         rec.T_fused = rec.T_world_frag.copy()
         rec.fused_unix_s = time.time()
         self.fragments_fused_world += 1
+        self._newly_fused.append((rec.edge_id, rec.seq))
         if self.params.loop_closure:
             self._add_to_graph(em, rec)
 
@@ -258,28 +313,130 @@ class CloudFusion:
         self.loops_shed += max(0, len(candidates) - keep)
         candidates = candidates[:keep]  # best scores first
         for cand_key, score in candidates:
-            cand = self.edges[cand_key[0]].fragments[cand_key[1]]
-            res = verify_candidate(
-                cand.keypoints, rec.keypoints, self._surface(cand), self._surface(rec), self.params.loop
-            )
-            entry = {
-                "a": list(cand_key),
-                "b": list(key),
-                "score": float(score),
-                "verified": bool(res.success),
-                "reason": res.reason,
-                "inter_edge": cand_key[0] != rec.edge_id,
-                "t_a_s": float(cand.timestamps_s[0]),
-                "t_b_s": float(rec.timestamps_s[0]),
-                "accepted": None,
-            }
-            if res.success:
-                lid = self.graph.add_loop(cand_key, key, res.T_a_b, res.information)
-                self._loop_ids[lid] = len(self.loops)
-                self._pending_loops += 1
-            self.loops.append(entry)
+            self._submit(VerifyJob("loop", cand_key, key, float(score)))
         if self.params.join_by_loop:
             self._join_by_loop(rec)
+
+    # -- the slow path: verifying candidates ---------------------------------------------------
+    def _submit(self, job: VerifyJob) -> None:
+        """Verify ``job`` now, or queue it for the slow path (``defer_verification``)."""
+        pair = frozenset((job.a, job.b))
+        if pair in self._tried_pairs:  # verification is deterministic: the verdict would repeat
+            self.loops_skipped_repeat += 1
+            return
+        self._tried_pairs.add(pair)
+        if self.defer_verification:
+            self._jobs.append(job)
+            return
+        self.compute_job(job)
+        self.apply_job(job)
+
+    @property
+    def verify_backlog(self) -> int:
+        """Candidates queued for verification (not handed to a worker yet)."""
+        return len(self._jobs)
+
+    def pop_job(self, kind: Literal["loop", "join"] | None = None) -> VerifyJob | None:
+        """The next queued candidate, for :meth:`compute_job` (on any thread), or None: the
+        oldest join candidate first (an edge outside the world is the worst error the map has),
+        then the oldest loop candidate; ``kind`` restricts it to one kind."""
+        for i, job in enumerate(self._jobs):
+            if job.kind == "join" and kind in (None, "join"):
+                del self._jobs[i]
+                return job
+        if kind == "join" or not self._jobs:
+            return None
+        for i, job in enumerate(self._jobs):
+            if job.kind == "loop":
+                del self._jobs[i]
+                return job
+        return None
+
+    def shed_jobs(self, keep: int) -> int:
+        """Drop the oldest queued loop candidates beyond ``keep`` (load shedding; the pairs may
+        come up again). Join candidates are kept: an edge outside the world is worse than a
+        missed loop. Returns how many were dropped (also counted in ``loops_shed``)."""
+        n_loop = sum(1 for j in self._jobs if j.kind == "loop")
+        drop = n_loop - max(0, keep)
+        if drop <= 0:
+            return 0
+        kept: deque[VerifyJob] = deque()
+        dropped = 0
+        for j in self._jobs:
+            if j.kind == "loop" and dropped < drop:
+                dropped += 1
+                self._tried_pairs.discard(frozenset((j.a, j.b)))
+                continue
+            kept.append(j)
+        self._jobs = kept
+        self.loops_shed += dropped
+        return dropped
+
+    def compute_job(self, job: VerifyJob) -> VerifyJob:
+        """Verify the candidate (descriptor matching, RANSAC, ICP): the costly part.
+
+        Reads only what never changes once a fragment is in (keypoints, blocks; the surface
+        cache is filled idempotently), so it may run on a worker thread while the fusion
+        thread fuses and meshes.
+        """
+        t0 = time.perf_counter()
+        ra = self.edges[job.a[0]].fragments[job.a[1]]
+        rb = self.edges[job.b[0]].fragments[job.b[1]]
+        assert ra.keypoints is not None and rb.keypoints is not None
+        job.result = verify_candidate(
+            ra.keypoints, rb.keypoints, self._surface(ra), self._surface(rb), self.params.loop
+        )
+        job.seconds = time.perf_counter() - t0
+        return job
+
+    def apply_job(self, job: VerifyJob) -> None:
+        """Put a computed verdict into the map (fusion thread): a loop edge, or a join."""
+        res = job.result
+        if res is None:
+            raise ValueError(f"verify job {job.a} ~ {job.b} was not computed")
+        self.verify_seconds += job.seconds
+        ra = self.edges[job.a[0]].fragments[job.a[1]]
+        rb = self.edges[job.b[0]].fragments[job.b[1]]
+        em_b = self.edges[job.b[0]]
+        if job.kind == "join" and not em_b.joined:
+            self._apply_join_by_loop(ra, rb, job.score, res, job.seconds)
+            return
+        # A loop between world fragments (or a join candidate whose edge joined meanwhile:
+        # its verdict is a plain loop now, for the robust optimiser to weigh).
+        if ra.T_world_frag is None or rb.T_world_frag is None:
+            return
+        entry = {
+            "a": list(job.a),
+            "b": list(job.b),
+            "score": float(job.score),
+            "verified": bool(res.success),
+            "reason": res.reason,
+            "inter_edge": job.a[0] != job.b[0],
+            "t_a_s": float(ra.timestamps_s[0]),
+            "t_b_s": float(rb.timestamps_s[0]),
+            "accepted": None,
+        }
+        if res.success and self.params.loop_closure:
+            lid = self.graph.add_loop(job.a, job.b, res.T_a_b, res.information)
+            self._loop_ids[lid] = len(self.loops)
+            self._pending_loops += 1
+        self.loops.append(entry)
+
+    def drain_jobs(self) -> int:
+        """Fuse every joined edge's queued fragment, and verify and apply every queued candidate
+        here (finalize, replays; each may queue more of the other); returns how many candidates."""
+        n = 0
+        while self._to_world or self._jobs:
+            self.fuse_joined_pending(None)
+            while (job := self.pop_job()) is not None:
+                self.apply_job(self.compute_job(job))
+                n += 1
+        return n
+
+    def take_newly_fused(self) -> list[tuple[str, int]]:
+        """Fragments fused into the world model since the last call (for mesh latency)."""
+        out, self._newly_fused = self._newly_fused, []
+        return out
 
     def _index(self, rec: FragmentRecord) -> None:
         """Add a fragment's keypoint descriptors to the place index (once)."""
@@ -310,66 +467,108 @@ class CloudFusion:
             exclude=lambda k: k[0] == rec.edge_id or self.edges[k[0]].joined == mine.joined,
             min_score=self.params.loop_min_score,
         )
+        joined_before = {e.edge_id for e in self.edges.values() if e.joined}
         for cand_key, score in candidates:
             cand = self.edges[cand_key[0]].fragments[cand_key[1]]
             world_rec, edge_rec = (rec, cand) if mine.joined else (cand, rec)
             em = self.edges[edge_rec.edge_id]
             if em.joined or world_rec.T_world_frag is None or edge_rec.keypoints is None:
                 continue
-            t0 = time.perf_counter()
-            res = verify_candidate(
-                world_rec.keypoints,
-                edge_rec.keypoints,
-                self._surface(world_rec),
-                self._surface(edge_rec),
-                self.params.loop,
+            self._submit(
+                VerifyJob("join", (world_rec.edge_id, world_rec.seq), (edge_rec.edge_id, edge_rec.seq), score)
             )
-            em.attempts += 1
-            em.last_reason = f"loop {world_rec.edge_id}/{world_rec.seq}: {res.reason}"
-            self.loops.append(
-                {
-                    "a": [world_rec.edge_id, world_rec.seq],
-                    "b": [edge_rec.edge_id, edge_rec.seq],
-                    "score": float(score),
-                    "verified": bool(res.success),
-                    "reason": res.reason,
-                    "inter_edge": True,
-                    "join": True,
-                    "t_a_s": float(world_rec.timestamps_s[0]),
-                    "t_b_s": float(edge_rec.timestamps_s[0]),
-                    "accepted": True if res.success else None,
-                }
-            )
-            reg = RegistrationResult(
-                bool(res.success),
-                world_rec.T_world_frag @ res.T_a_b @ invert_rigid(edge_rec.T_edge_frag),
-                float(res.fitness),
-                float(res.inlier_rmse_m),
-                0.0,
-                res.information,
-                f"loop closure {world_rec.edge_id}/{world_rec.seq} ~ {edge_rec.edge_id}/{edge_rec.seq}: "
-                f"{res.reason}",
-            )
-            log.info("join %s by loop closure: %s (%s)", em.edge_id, res.success, reg.reason)
-            if not res.success:
-                continue
-            self.joins.append(JoinEvent(em.edge_id, True, reg, time.perf_counter() - t0))
-            em.T_world_edge = reg.T_target_source
-            em.joined_unix_s = time.time()
-            em.local = None
-            for r in sorted(em.fragments.values(), key=lambda r: r.seq):
-                self._fuse_world(em, r)
-            if self.params.loop_closure:
-                self.graph.add_loop(
-                    (world_rec.edge_id, world_rec.seq),
-                    (edge_rec.edge_id, edge_rec.seq),
-                    res.T_a_b,
-                    res.information,
-                    True,
-                )
-                self._pending_loops += 1
-            return True
+            if em.joined and em.edge_id not in joined_before:  # joined by this candidate (inline)
+                return True
         return False
+
+    def _apply_join_by_loop(
+        self,
+        world_rec: FragmentRecord,
+        edge_rec: FragmentRecord,
+        score: float,
+        res: LoopResult,
+        seconds: float,
+    ) -> None:
+        """A verified (or failed) join candidate: on success the edge joins the world through it."""
+        em = self.edges[edge_rec.edge_id]
+        assert world_rec.T_world_frag is not None
+        em.attempts += 1
+        em.last_reason = f"loop {world_rec.edge_id}/{world_rec.seq}: {res.reason}"
+        self.loops.append(
+            {
+                "a": [world_rec.edge_id, world_rec.seq],
+                "b": [edge_rec.edge_id, edge_rec.seq],
+                "score": float(score),
+                "verified": bool(res.success),
+                "reason": res.reason,
+                "inter_edge": True,
+                "join": True,
+                "t_a_s": float(world_rec.timestamps_s[0]),
+                "t_b_s": float(edge_rec.timestamps_s[0]),
+                "accepted": True if res.success else None,
+            }
+        )
+        reg = RegistrationResult(
+            bool(res.success),
+            world_rec.T_world_frag @ res.T_a_b @ invert_rigid(edge_rec.T_edge_frag),
+            float(res.fitness),
+            float(res.inlier_rmse_m),
+            0.0,
+            res.information,
+            f"loop closure {world_rec.edge_id}/{world_rec.seq} ~ {edge_rec.edge_id}/{edge_rec.seq}: "
+            f"{res.reason}",
+        )
+        log.info("join %s by loop closure: %s (%s)", em.edge_id, res.success, reg.reason)
+        if not res.success:
+            return
+        self.joins.append(JoinEvent(em.edge_id, True, reg, seconds))
+        self._join_edge(em, reg.T_target_source, edge_rec.seq)
+        if self.params.loop_closure:
+            self.graph.add_loop(
+                (world_rec.edge_id, world_rec.seq),
+                (edge_rec.edge_id, edge_rec.seq),
+                res.T_a_b,
+                res.information,
+                True,
+            )
+            self._pending_loops += 1
+
+    def _join_edge(self, em: EdgeMap, T_world_edge: np.ndarray, anchor_seq: int) -> None:
+        """``em`` joins the world at ``T_world_edge``; its fragments go into the world model.
+
+        The anchor (the fragment the join constraint ties to) is fused at once. With
+        ``defer_verification`` the others queue for :meth:`fuse_joined_pending`, one at a time
+        between new fragments: fusing a whole edge's map at once held the fast path for
+        seconds (a fragment each ~0.3-0.6 s); until fused, a fragment's pose is
+        ``T_world_edge · T_edge_frag`` (the trajectory has it at once).
+        """
+        em.T_world_edge = np.asarray(T_world_edge, np.float64)
+        em.joined_unix_s = time.time()
+        em.local = None
+        self._fuse_world(em, em.fragments[anchor_seq])
+        rest = [(em.edge_id, s) for s in sorted(em.fragments) if s != anchor_seq]
+        if self.defer_verification:
+            self._to_world.extend(rest)
+        else:
+            for key in rest:
+                self._fuse_world(em, em.fragments[key[1]])
+
+    @property
+    def join_backlog(self) -> int:
+        """Fragments of newly joined edges waiting to be fused into the world model."""
+        return len(self._to_world)
+
+    def fuse_joined_pending(self, max_fragments: int | None = 1) -> int:
+        """Fuse up to ``max_fragments`` (None: all) queued fragments of joined edges into the world."""
+        done = 0
+        while self._to_world and (max_fragments is None or done < max_fragments):
+            edge_id, seq = self._to_world.popleft()
+            em = self.edges[edge_id]
+            rec = em.fragments[seq]
+            if rec.T_fused is None:
+                self._fuse_world(em, rec)
+                done += 1
+        return done
 
     def _surface(self, rec: FragmentRecord) -> o3d.geometry.PointCloud:
         key = (rec.edge_id, rec.seq)
@@ -377,7 +576,9 @@ class CloudFusion:
             self._pcd[key] = fragment_point_cloud(rec.blocks)
         return self._pcd[key]
 
-    def optimise(self, refuse_budget_s: float | None = None) -> dict | None:
+    def optimise(
+        self, refuse_budget_s: float | None = None, yield_to: Callable[[], bool] | None = None
+    ) -> dict | None:
         """Optimise the pose graph if a loop closed since the last time; re-fuse what moved.
 
         Re-fusing a fragment costs two fusions (out at its old pose, in at its new one); after
@@ -404,7 +605,7 @@ class CloudFusion:
             if move is not None:
                 self._refuse_pending[(edge_id, seq)] = move
         t0 = time.perf_counter()
-        moved = self.refuse_pending(refuse_budget_s)
+        moved = self.refuse_pending(refuse_budget_s, yield_to)
         info = {
             "nodes": len(res.poses),
             "loops_accepted": len(res.accepted_loops),
@@ -430,9 +631,13 @@ class CloudFusion:
             return dist + ang
         return None
 
-    def refuse_pending(self, budget_s: float | None = None) -> int:
+    def refuse_pending(
+        self, budget_s: float | None = None, yield_to: Callable[[], bool] | None = None
+    ) -> int:
         """Re-fuse waiting fragments at their optimised poses, largest move first, until
-        ``budget_s`` is spent (None: all). Returns how many were re-fused."""
+        ``budget_s`` is spent (None: all) or ``yield_to()`` says that something more urgent
+        waits (checked between fragments, after the first: new fragments must not wait behind
+        corrections). Returns how many were re-fused."""
         if not self._refuse_pending or self.world is None:
             return 0
         if budget_s is None:  # (the budgeted call runs every turn of the cloud's loop: keep it cheap)
@@ -461,6 +666,8 @@ class CloudFusion:
         for key in sorted(self._refuse_pending, key=self._refuse_pending.__getitem__, reverse=True):
             if budget_s is not None and done and time.perf_counter() - t0 >= budget_s:
                 break
+            if yield_to is not None and done and yield_to():
+                break
             del self._refuse_pending[key]
             rec = self.edges[key[0]].fragments[key[1]]
             if self._moved(rec) is None:  # moved back since
@@ -485,14 +692,24 @@ class CloudFusion:
     def try_join(self) -> list[JoinEvent]:
         """Try to register every unjoined edge whose map or the world map grew since its last try."""
         events: list[JoinEvent] = []
-        if self.world is None:
-            return events
+        # One snapshot of the world per round; after a join the world grew, so plan again.
+        while (job := self.plan_joins()) is not None:
+            new = self.apply_register(self.compute_register(job))
+            events += new
+            if not any(ev.success for ev in new):
+                break
+        return events
+
+    def plan_joins(self) -> RegisterJob | None:
+        """The registrations due now (see :meth:`_should_try`), with their point clouds; None if none.
+
+        Fusion thread: it reads the world and the edges' own maps. Marks the edges as tried.
+        """
+        if self.world is None or self.world_fragment_count() == 0:
+            return None
         n_world = self.world_fragment_count()
-        if n_world == 0:
-            return events
-        target: o3d.geometry.PointCloud | None = None
-        target_features = None
         complete = self.all_complete()
+        sources: dict[str, o3d.geometry.PointCloud] = {}
         for em in self.edges.values():
             if em.joined or em.local is None:
                 continue
@@ -502,26 +719,43 @@ class CloudFusion:
             em.last_attempt = state
             em.final_attempted = complete
             em.attempts += 1
-            t0 = time.perf_counter()
-            if target is None:
-                target = self.world.extract_point_cloud(self.params.mesh_weight_threshold)
-                target_features = prepare_features(target, self.params.registration)
-            source = em.local.extract_point_cloud(self.params.mesh_weight_threshold)
-            res = register_global(source, target, self.params.registration, target_features)
-            ev = JoinEvent(em.edge_id, res.success, res, time.perf_counter() - t0)
+            sources[em.edge_id] = em.local.extract_point_cloud(self.params.mesh_weight_threshold)
+        if not sources:
+            return None
+        target = self.world.extract_point_cloud(self.params.mesh_weight_threshold)
+        return RegisterJob(target, sources)
+
+    def compute_register(self, job: RegisterJob) -> RegisterJob:
+        """Register each source map against the target (FPFH + RANSAC + ICP); any thread."""
+        t0 = time.perf_counter()
+        features = prepare_features(job.target, self.params.registration)
+        for edge_id, source in job.sources.items():
+            res = register_global(source, job.target, self.params.registration, features)
+            t1 = time.perf_counter()
+            job.results[edge_id] = (res, t1 - t0)  # (the first one includes the world's features)
+            t0 = t1
+        return job
+
+    def apply_register(self, job: RegisterJob) -> list[JoinEvent]:
+        """Join the edges whose registration succeeded (fusion thread); the first success only,
+        since the world it was registered against grew with it (the rest retry against that)."""
+        events: list[JoinEvent] = []
+        for edge_id, (res, seconds) in job.results.items():
+            em = self.edges[edge_id]
+            ev = JoinEvent(edge_id, res.success, res, seconds)
             events.append(ev)
             self.joins.append(ev)
             em.last_reason = res.reason
-            log.info("register %s against world: %s (%s)", em.edge_id, res.success, res.reason)
-            if res.success:
-                em.T_world_edge = res.T_target_source
-                em.joined_unix_s = time.time()
-                em.local = None
-                for rec in sorted(em.fragments.values(), key=lambda r: r.seq):
-                    self._fuse_world(em, rec)
+            log.info("register %s against world: %s (%s)", edge_id, res.success, res.reason)
+            if res.success and not em.joined:
+                self._join_edge(em, res.T_target_source, min(em.fragments))
                 self._tie_join(em, res)
-                target = None  # the world grew
-                n_world = self.world_fragment_count()
+                # The others were registered against the world without this edge: let them
+                # try again against the grown world.
+                for other in job.results:
+                    if other != edge_id and not self.edges[other].joined:
+                        self.edges[other].last_attempt = (-1, -1)
+                break
         return events
 
     def _should_try(self, em: EdgeMap, state: tuple[int, int], complete: bool) -> bool:
@@ -617,6 +851,10 @@ class CloudFusion:
             "loop_closures": {
                 "candidates": len(self.loops),
                 "shed": self.loops_shed,
+                "skipped_repeat": self.loops_skipped_repeat,
+                "queued": len(self._jobs),
+                "join_backlog": len(self._to_world),
+                "verify_seconds": self.verify_seconds,
                 "verified": sum(1 for lc in self.loops if lc["verified"]),
                 "accepted": sum(1 for lc in self.loops if lc["accepted"] is True),
                 "rejected": sum(1 for lc in self.loops if lc["verified"] and lc["accepted"] is False),

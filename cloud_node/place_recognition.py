@@ -144,6 +144,7 @@ class PlaceIndex:
         self._df = np.zeros(0, np.int64)  # fragments containing each word
         self._weighted: np.ndarray | None = None  # cached L2-normalised TF-IDF rows
         self._idf: np.ndarray | None = None
+        self._last_histogram: tuple[np.ndarray, Vocabulary, np.ndarray] | None = None
 
     # -- content ---------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -263,10 +264,18 @@ class PlaceIndex:
     # -- internals -------------------------------------------------------------------------
     def _histogram(self, d: np.ndarray) -> np.ndarray:
         assert self.vocabulary is not None
+        # The cloud asks about one fragment's descriptors up to three times in a row (query for
+        # loops, add, query for joins): quantising them once saves most of the index's time.
+        last = self._last_histogram
+        if last is not None and last[0] is d and last[1] is self.vocabulary:
+            return last[2]
         W = len(self.vocabulary)
         words = self.vocabulary.quantise(d)
         h = np.bincount(words, minlength=W).astype(np.float32)
-        return h / max(1.0, float(h.sum()))
+        h /= max(1.0, float(h.sum()))
+        h.flags.writeable = False  # shared by the calls that hit the cache
+        self._last_histogram = (d, self.vocabulary, h)
+        return h
 
     def _insert(self, key: Hashable, tf: np.ndarray) -> None:
         W = len(tf)

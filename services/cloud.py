@@ -3,11 +3,25 @@
 Order of work for every fragment: decode (refused with a logged reason if bad), store durably
 (SQLite, synced), acknowledge, then fuse. A restart reloads the store, so nothing acknowledged
 is lost and a re-sent duplicate is acknowledged again but fused once.
+
+Fusion is split in two paths, as SLAM back-ends split tracking from mapping:
+
+* the fast path (main thread), per fragment: place it by its edge's odometry chain, fuse it into
+  the world model (or its edge's own map), index it for place recognition, queue its loop
+  candidates; then extract the mesh regions it touched and publish. Bounded work per fragment,
+  and it never waits for the slow path;
+* the slow path, behind it: loop-candidate verification and map-to-map registration run on a
+  worker thread at a lower CPU priority (pure computation on immutable inputs; the verdicts are
+  applied by the main thread between fragments), pose-graph optimisation and re-fusion of the
+  fragments it moved run on the main thread only while no fragment waits. Under load the oldest
+  queued candidates are shed (``cloud.shed_*``); corrections reach the mesh later.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
+import json
 import os
 import queue
 import threading
@@ -19,7 +33,7 @@ import numpy as np
 import open3d as o3d
 import zenoh
 
-from cloud_node.fusion import CloudFusion
+from cloud_node.fusion import CloudFusion, RegisterJob, VerifyJob
 from cloud_node.store import FragmentStore
 from edge_node.sources.tum import write_tum_trajectory
 from proto import (
@@ -40,6 +54,8 @@ from scheduler.profiles import load_profile
 from services.config import Settings
 from services.offload_worker import OffloadWorkers
 from services.runtime import BLOCK, Node, cpu_load
+
+TRACE_FRAGMENTS = 5000  # the latest fragments whose latency breakdown is kept (cloud_stats.json)
 
 
 class CloudNode(Node):
@@ -89,6 +105,20 @@ class CloudNode(Node):
         self._lock = threading.Lock()
         # The fusion state is mutated by the main thread only; status queries read this snapshot.
         self._fusion_stats: dict[str, Any] = self.fusion.stats()
+        # The slow path's worker: one job in flight at a time (the queue in CloudFusion stays
+        # sheddable); results come back through _slow_out and are applied by the main thread.
+        self.fusion.defer_verification = True
+        self._slow_in: queue.Queue[VerifyJob | RegisterJob] = queue.Queue(maxsize=1)
+        self._slow_out: queue.Queue[VerifyJob | RegisterJob | BaseException] = queue.Queue()
+        self._slow_in_flight = 0
+        self._last_plan_t = 0.0
+        self._last_opt_t = 0.0
+        self._stats_t = 0.0
+        self._t_recv: dict[tuple[str, int], float] = {}  # receipt time of fragments not yet meshed
+        self.fragment_to_world_mesh_ms: list[float] = []
+        self.slow_busy_s = 0.0
+        self.stage_s: dict[str, dict[str, float]] = {}  # main-thread time per stage (cloud_stats.json)
+        self.trace: dict[tuple[str, int], list[float]] = {}  # per fragment, see _enqueue
 
     # -- ingest (zenoh thread) ---------------------------------------------------------------
     def _reject(self, key: str, reason: str, edge_seq: tuple[str, int] | None) -> None:
@@ -162,6 +192,11 @@ class CloudNode(Node):
     def _enqueue(self, frag: Fragment, t_recv: float) -> None:
         """A stored fragment for the main thread: in memory if the inbox has room (and nothing
         waits before it), else as a key in the backlog, read back from the store later."""
+        # Where a fragment's latency goes: received, stored + acked, fused (start, end), meshed.
+        self.trace[(frag.edge_id, frag.seq)] = [t_recv, time.time()]
+        if len(self.trace) > TRACE_FRAGMENTS:
+            with contextlib.suppress(StopIteration, KeyError, RuntimeError):
+                del self.trace[next(iter(self.trace))]
         with self._lock:
             if not self._backlog:
                 try:
@@ -289,28 +324,143 @@ class CloudNode(Node):
             except (ProtoError, ValueError) as e:
                 self.log.error("stored fragment %s/%d unreadable: %s", edge_id, seq, e)
         if self.reloaded:
+            # Their loop candidates are queued: the slow path verifies them behind new fragments.
             self.log.info("reloaded %d fragments from %s", self.reloaded, self.store.path)
-            self._join()
             self._dirty = True
 
-    def _join(self) -> None:
+    def _optimise(self, final: bool = False) -> None:
+        """Optimise the pose graph if a loop closed; re-fuse what moved within the refuse budget,
+        giving way as soon as a fragment waits (unless ``final``)."""
         t0 = time.perf_counter()
-        joined = self.fusion.try_join()
         try:
-            optimised = self.fusion.optimise(refuse_budget_s=self.settings.cloud.refuse_budget_s)
+            optimised = self.fusion.optimise(
+                refuse_budget_s=self.settings.cloud.refuse_budget_s,
+                yield_to=None if final else self._fragment_waits,
+            )
         except Exception:  # the map stays as it was; the service carries on
             self.log.exception("pose-graph optimisation failed")
             optimised = None
         if optimised is not None:
             self._dirty = True
-        if joined or optimised is not None:
             self.busy_s += time.perf_counter() - t0
+            self._stage("optimise", t0)
+
+    def _fragment_waits(self) -> bool:
+        return self.backlog() > 0
+
+    # -- slow path ---------------------------------------------------------------------------
+    def _slow_loop(self) -> None:
+        """Worker thread: verifies loop candidates and registers maps (no map mutation here).
+
+        Runs at a lower priority (nice ``cloud.slow_path_nice``; Open3D's threads it starts inherit it),
+        so on a CPU shared with edges the fast path gets the cores first and the slow path takes
+        what is left, falling behind (and shedding) rather than delaying the mesh.
+        """
+        # Not Linux, or not permitted: same priority, and it still works.
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.settings.cloud.slow_path_nice)
+        while not self.stop.is_set():
+            try:
+                job = self._slow_in.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            t0 = time.perf_counter()
+            # A join candidate is cheap and brings a whole edge into the world: default priority.
+            nice = (
+                0 if isinstance(job, VerifyJob) and job.kind == "join" else self.settings.cloud.slow_path_nice
+            )
+            with contextlib.suppress(OSError, AttributeError):
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+            try:
+                if isinstance(job, RegisterJob):
+                    self.fusion.compute_register(job)
+                else:
+                    self.fusion.compute_job(job)
+                self._slow_out.put(job)
+            except BaseException as e:  # reported to the main thread, which logs it
+                self._slow_out.put(e)
+            dt = time.perf_counter() - t0
+            with self._lock:
+                self.busy_s += dt
+                self.slow_busy_s += dt
+
+    def _collect_slow(self) -> bool:
+        """Apply the slow path's finished results (main thread); True if any."""
+        got = False
+        while True:
+            try:
+                item = self._slow_out.get_nowait()
+            except queue.Empty:
+                return got
+            got = True
+            self._slow_in_flight -= 1
+            t0 = time.perf_counter()
+            if isinstance(item, BaseException):
+                self.log.error("slow-path job failed: %r", item)
+            elif isinstance(item, RegisterJob):
+                if any(ev.success for ev in self.fusion.apply_register(item)):
+                    self._dirty = True
+            else:
+                joined_before = sum(e.joined for e in self.fusion.edges.values())
+                self.fusion.apply_job(item)
+                if sum(e.joined for e in self.fusion.edges.values()) > joined_before:
+                    self._dirty = True
+            self.busy_s += time.perf_counter() - t0
+            self._stage("apply_" + ("register" if isinstance(item, RegisterJob) else "verdict"), t0)
+
+    def _feed_slow(self) -> None:
+        """Hand the worker its next job if it is idle: a due map registration, else the oldest
+        queued loop candidate (after shedding those beyond what the slow path can catch up)."""
+        if self._slow_in_flight:
+            return
+        cs = self.settings.cloud
+        self.fusion.shed_jobs(cs.shed_all_depth * max(1, cs.params.loop_candidates))
+        # Join candidates first (cheap, and they bring a whole edge into the world), then a due
+        # map-to-map registration (seconds), then loop candidates.
+        job: VerifyJob | RegisterJob | None = self.fusion.pop_job("join")
+        now = time.time()
+        if job is None and now - self._last_plan_t >= cs.mesh_interval_s:
+            self._last_plan_t = now
+            t0 = time.perf_counter()
+            job = self.fusion.plan_joins()
+            if job is not None:
+                self._stage("plan_joins", t0)
+        if job is None:
+            job = self.fusion.pop_job()
+        if job is not None:
+            self._slow_in_flight += 1
+            self._slow_in.put(job)
+
+    def _drain_slow(self) -> None:
+        """Finish the slow path here (finalize): wait for the job in flight, verify every queued
+        candidate, and register unjoined edges until nothing changes."""
+        while self._slow_in_flight:
+            if not self._collect_slow():
+                time.sleep(0.01)
+        while True:
+            t0 = time.perf_counter()
+            n = self.fusion.drain_jobs()
+            joined = any(ev.success for ev in self.fusion.try_join())
+            self.busy_s += time.perf_counter() - t0
+            if joined:
+                self._dirty = True
+            if not joined and not n and not self.fusion.verify_backlog:
+                return
 
     def _fuse(self, frag: Fragment, t_recv: float) -> None:
+        t0 = time.perf_counter()
+        tr = self.trace.setdefault((frag.edge_id, frag.seq), [t_recv, t_recv])
+        tr.append(time.time())
+        self._fuse_inner(frag, t_recv)
+        tr.append(time.time())
+        self._stage("fuse", t0)
+
+    def _fuse_inner(self, frag: Fragment, t_recv: float) -> None:
         t0 = time.perf_counter()
         try:
             if self.fusion.add_fragment(frag):
                 self._pending_since.append(t_recv)
+                self._t_recv[(frag.edge_id, frag.seq)] = t_recv
                 self._dirty = True
         except ValueError as e:
             self.log.error("fragment %s/%d not fused: %s", frag.edge_id, frag.seq, e)
@@ -337,8 +487,17 @@ class CloudNode(Node):
         # Which edge each trajectory row came from (same order), for reports and viewers.
         (self.out_dir / "trajectory_edges.txt").write_text("".join(f"{e}\n" for e in ids))
         now = time.time()
+        n_new = len(self._pending_since)
+        worst_ms = max(((now - t) * 1e3 for t in self._pending_since), default=0.0)
         self.fragment_to_mesh_ms.extend((now - t) * 1e3 for t in self._pending_since)
         self._pending_since.clear()
+        for tr in list(self.trace.values()):  # (a copy: the ingest thread adds to it)
+            if len(tr) == 4:
+                tr.append(now)
+        for key in self.fusion.take_newly_fused():  # now in the world mesh (reloaded ones: no time)
+            t = self._t_recv.pop(key, None)
+            if t is not None:
+                self.fragment_to_world_mesh_ms.append((now - t) * 1e3)
         nv, nt = len(mesh.vertices), len(mesh.triangles)
         bmin = mesh.get_min_bound() if nv else np.zeros(3)
         bmax = mesh.get_max_bound() if nv else np.zeros(3)
@@ -363,7 +522,38 @@ class CloudNode(Node):
         self._dirty = False
         self._last_mesh_t = time.time()
         self.busy_s += time.perf_counter() - t0
-        self.log.info("mesh %d: %d vertices, %d triangles, edges joined %s", self.mesh_seq, nv, nt, joined)
+        self._stage("mesh", t0)
+        self.log.info(
+            "mesh %d: %d vertices, %d triangles, edges joined %s; %d new fragments (oldest %.0f ms), "
+            "built in %.0f ms",
+            self.mesh_seq,
+            nv,
+            nt,
+            joined,
+            n_new,
+            worst_ms,
+            (time.perf_counter() - t0) * 1e3,
+        )
+
+    def _write_stats(self) -> None:
+        """All of this node's figures (more than report.json copies) to output_dir/cloud_stats.json."""
+
+        st = self.stats()
+        st["main_thread_stages"] = {k: dict(v) for k, v in self.stage_s.items()}
+        # Per fragment, ms after receipt: stored and acked, fuse start, fuse end, in a mesh.
+        st["fragment_trace_ms"] = {
+            f"{e}/{q}": [round((x - tr[0]) * 1e3) for x in tr[1:]] for (e, q), tr in list(self.trace.items())
+        }
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        (self.out_dir / "cloud_stats.json").write_text(json.dumps(st, indent=1, default=str) + "\n")
+
+    def _stage(self, name: str, t0: float) -> None:
+        """Account main-thread time since ``t0`` to stage ``name`` (total, count, max seconds)."""
+        dt = time.perf_counter() - t0
+        st = self.stage_s.setdefault(name, {"total_s": 0.0, "count": 0, "max_s": 0.0})
+        st["total_s"] += dt
+        st["count"] += 1
+        st["max_s"] = max(st["max_s"], dt)
 
     def main_loop(self) -> None:
         assert self.session is not None
@@ -380,49 +570,81 @@ class CloudNode(Node):
         self.every(self.settings.telemetry_interval_s, self._telemetry)
         worker = threading.Thread(target=self._offload_loop, daemon=True, name="cloud-offload")
         worker.start()
+        slow = threading.Thread(target=self._slow_loop, daemon=True, name="cloud-slow-path")
+        slow.start()
+        # The fast path (this thread) before the other work on a shared host, where permitted
+        # (root or CAP_SYS_NICE; else the default priority). Set after the threads started, so
+        # they do not inherit it.
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.settings.cloud.fast_path_nice)
         cs = self.settings.cloud
-        last_join_t = time.time()
         while not self.stop.is_set():
             self._refill()
+            fused = False
+            # Fast path: fuse what waits. The inbox wait is short while slow work is pending,
+            # so results are applied and the worker fed promptly.
+            busy = self._slow_in_flight or self.fusion.verify_backlog or self.fusion.join_backlog
+            idle_wait_s = 0.02 if busy else 0.2
             try:
-                frag, t_recv = self.inbox.get(timeout=0.2)
-                # Load shedding: under a backlog verify fewer loop candidates per fragment, so
-                # the cloud keeps up with the edges instead of falling further behind.
-                backlog = self.backlog()
-                if backlog > cs.shed_all_depth:
+                frag, t_recv = self.inbox.get(timeout=idle_wait_s)
+                # Load shedding: with fragments or candidates queued, each new fragment brings
+                # fewer candidates, so the slow path catches up instead of falling further behind.
+                depth = self.backlog() + self.fusion.verify_backlog // max(1, cs.params.loop_candidates)
+                if depth > cs.shed_all_depth:
                     self.fusion.loop_candidates_now = 0
-                elif backlog > cs.shed_inbox_depth:
+                elif depth > cs.shed_inbox_depth:
                     self.fusion.loop_candidates_now = cs.shed_loop_candidates
                 else:
                     self.fusion.loop_candidates_now = cs.params.loop_candidates
                 self._fuse(frag, t_recv)
-                continue_draining = self.backlog() > 0
+                fused = True
             except queue.Empty:
-                continue_draining = False
-            # Register, optimise and mesh when the inbox runs empty, or when they are due while
-            # a backlog lasts (a mesh only when idle never came under sustained load).
-            due = time.time() - last_join_t >= interval
-            if not continue_draining or due:
-                self._join()
-                last_join_t = time.time()
-                if not continue_draining and self.fusion.refuse_backlog:
+                pass
+            if not fused and self.fusion.join_backlog and not self._fragment_waits():
+                # A newly joined edge's fragments, one a turn, behind new fragments.
+                t0 = time.perf_counter()
+                fused = self.fusion.fuse_joined_pending(1) > 0
+                self._dirty |= fused
+                self.busy_s += time.perf_counter() - t0
+                self._stage("fuse_joined", t0)
+            self._collect_slow()
+            waiting = self.backlog() > 0
+            # Mesh once the waiting fragments are in (or when it is due during a sustained
+            # stream), before any slow work of this turn.
+            due = time.time() - self._last_mesh_t >= interval
+            if self._dirty and due and (not waiting or fused):
+                self._build_mesh()
+                waiting = self.backlog() > 0
+            if not waiting:
+                # Slow path, main-thread part: optimisation (at most once per mesh interval: loops
+                # verified meanwhile are optimised together) and re-fusion, giving way to fragments.
+                if time.time() - self._last_opt_t >= interval:
+                    self._optimise()
+                    self._last_opt_t = time.time()
+                if self.fusion.refuse_backlog and not self._fragment_waits():
                     t0 = time.perf_counter()
-                    if self.fusion.refuse_pending(cs.refuse_budget_s):
+                    if self.fusion.refuse_pending(cs.refuse_budget_s, self._fragment_waits):
                         self._dirty = True
                     self.busy_s += time.perf_counter() - t0
-                if self._dirty and time.time() - self._last_mesh_t >= interval:
-                    self._build_mesh()
+                    self._stage("refuse", t0)
+            self._feed_slow()
             with self._lock:
                 fin, self._finalize = self._finalize, []
-            self._fusion_stats = self.fusion.stats() | {"all_complete": self.fusion.all_complete()}
+            if fin or time.time() - self._stats_t >= 0.25:  # (the loop turns fast; stats walk every loop)
+                self._fusion_stats = self.fusion.stats() | {"all_complete": self.fusion.all_complete()}
+                self._stats_t = time.time()
             if fin:
                 while self.backlog():
                     self._refill()
                     self._fuse(*self.inbox.get())
-                self._join()
+                if self._dirty:  # the fast path's mesh first: the last fragments wait for no slow work
+                    self._build_mesh()
+                self._drain_slow()
+                self._optimise(final=True)
                 self.fusion.refuse_pending(None)  # the final model has every fragment where it belongs
                 self._build_mesh()
                 self._fusion_stats = self.fusion.stats() | {"all_complete": self.fusion.all_complete()}
+                self._write_stats()
                 for q in fin:
                     q.reply(q.key_expr, encode(self.status()))
                     q.drop()
@@ -433,6 +655,7 @@ class CloudNode(Node):
     def stats(self) -> dict[str, Any]:
         f = self._fusion_stats
         lat = np.asarray(self.fragment_to_mesh_ms) if self.fragment_to_mesh_ms else None
+        wlat = np.asarray(self.fragment_to_world_mesh_ms) if self.fragment_to_world_mesh_ms else None
         wall_s = time.time() - self.started_unix_s
         d = self.device
         busy = min(self.busy_s, wall_s)
@@ -450,7 +673,8 @@ class CloudNode(Node):
             if self.workers.frame_ms
             else None,
             "offload_sessions_open": len(self.workers.sessions),
-            "offload_busy_s": self.workers.busy_s,
+            "offload_busy_s": self.workers.busy_s,  # thread CPU seconds (energy)
+            "offload_wall_busy_s": self.workers.wall_busy_s,
             "last_reject_reason": self.last_reject_reason,
             "inbox": self.inbox.qsize(),
             "backlog": self.backlog(),
@@ -465,4 +689,10 @@ class CloudNode(Node):
             "profile": self.profile,
             "fragment_to_mesh_ms_p50": float(np.percentile(lat, 50)) if lat is not None else None,
             "fragment_to_mesh_ms_p95": float(np.percentile(lat, 95)) if lat is not None else None,
+            # Receipt to the first mesh with the fragment in the world model (an unjoined edge's
+            # fragments count from receipt to the mesh after their edge joined).
+            "fragment_to_world_mesh_ms_p50": float(np.percentile(wlat, 50)) if wlat is not None else None,
+            "fragment_to_world_mesh_ms_p95": float(np.percentile(wlat, 95)) if wlat is not None else None,
+            "slow_path_busy_s": self.slow_busy_s,
+            "slow_path_in_flight": self._slow_in_flight,
         }

@@ -141,7 +141,23 @@ class CloudSection(BaseModel):
         1.0,
         gt=0,
         description="seconds of re-fusing moved fragments (after a pose-graph optimisation) per "
-        "turn of the cloud's loop; the largest moves first, the rest in later turns",
+        "turn of the cloud's loop; the largest moves first, the rest in later turns, stopping early "
+        "when a fragment waits",
+    )
+    fast_path_nice: int = Field(
+        -10,
+        ge=-20,
+        le=19,
+        description="nice of the cloud's fast path (store, fuse, mesh, publish) where the process "
+        "may raise its priority (root or CAP_SYS_NICE; else ignored): on a host shared with edges "
+        "the cloud's fragments go first, as on its own machine; 0 leaves it at the default",
+    )
+    slow_path_nice: int = Field(
+        5,
+        ge=0,
+        le=19,
+        description="nice of the worker that verifies loop candidates and registers maps "
+        "(behind the fast path; join checks run at the default priority)",
     )
     profile: str = Field("bench-host", description="device profile; cloud-gpu-server for a real cloud")
     params: CloudParams = Field(default_factory=CloudParams)

@@ -435,6 +435,8 @@ def build_report(
             "registration_attempts",
             "fragment_to_mesh_ms_p50",
             "fragment_to_mesh_ms_p95",
+            "fragment_to_world_mesh_ms_p50",
+            "fragment_to_world_mesh_ms_p95",
             "fuse_ms_mean",
             "mesh",
             "loop_closures",
@@ -444,6 +446,8 @@ def build_report(
             "refine_history",
             "busy_s",
             "offload_busy_s",
+            "offload_wall_busy_s",
+            "slow_path_busy_s",
             "energy_j",
             "profile",
         )

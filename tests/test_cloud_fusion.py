@@ -81,6 +81,52 @@ def test_load_shedding_verifies_fewer_loop_candidates_and_counts_the_rest(two_la
     assert shed.fragments_fused_world == full.fragments_fused_world == len(frags)
 
 
+def test_deferred_verification_keeps_the_fast_path_free_and_catches_up(two_laps) -> None:
+    """With ``defer_verification`` (the service's mode) adding a fragment verifies nothing: its
+    candidates queue; verifying them behind (compute_job, then apply_job) repairs the drift as
+    inline verification does."""
+    frags, ts_gt, G = two_laps
+    bad = _drifted(frags, 0.6)
+    inline = _run(bad, loop_closure=True)
+    cf = CloudFusion(CloudParams(loop_closure=True))
+    cf.defer_verification = True
+    for f in bad:
+        cf.add_fragment(f)
+    queued = cf.verify_backlog
+    assert queued > 0 and cf.verify_seconds == 0.0 and not cf.loops
+    assert cf.fragments_fused_world == len(bad)  # in the world model before any verification
+    assert len(cf.take_newly_fused()) == len(bad) and cf.take_newly_fused() == []
+    while (job := cf.pop_job()) is not None:
+        cf.apply_job(cf.compute_job(job))  # (the service computes on a worker thread)
+    assert len(cf.loops) == queued and cf.verify_seconds > 0
+    cf.optimise()
+    st = cf.stats()["loop_closures"]
+    assert st["accepted"] >= 2 and st["queued"] == 0, st
+    ate_deferred = ate(*cf.trajectory()[:2], ts_gt, G).ate_rmse_m
+    ate_inline = ate(*inline.trajectory()[:2], ts_gt, G).ate_rmse_m
+    assert ate_deferred < 0.05 and ate_deferred < ate_inline + 0.01, (ate_deferred, ate_inline)
+
+
+def test_shedding_queued_candidates_drops_the_oldest_and_repeats_are_skipped(two_laps) -> None:
+    frags, _, _ = two_laps
+    cf = CloudFusion()
+    cf.defer_verification = True
+    for f in frags:
+        cf.add_fragment(f)
+    queued = cf.verify_backlog
+    newest = list(cf._jobs)[-3:]
+    assert cf.shed_jobs(3) == queued - 3 and cf.verify_backlog == 3
+    assert list(cf._jobs) == newest and cf.stats()["loop_closures"]["shed"] == queued - 3
+    # A pair queued (or verified) once is not queued again when it comes up a second time.
+    job = newest[0]
+    before = cf.loops_skipped_repeat
+    cf._submit(type(job)(job.kind, job.b, job.a, job.score))
+    assert cf.verify_backlog == 3 and cf.loops_skipped_repeat == before + 1
+    with pytest.raises(ValueError, match="not computed"):
+        cf.apply_job(type(job)(job.kind, job.a, job.b, job.score))
+    assert cf.drain_jobs() == 3 and cf.verify_backlog == 0 and len(cf.loops) == 3
+
+
 def test_refusing_within_a_budget_defers_the_rest_and_catches_up(two_laps) -> None:
     """A tiny re-fuse budget leaves moved fragments waiting; draining them gives the same map."""
     frags, _, _ = two_laps
@@ -132,9 +178,8 @@ def test_two_edges_join_with_no_prior(two_laps) -> None:
     assert ate(ts, T, ts_gt, G).ate_rmse_m < 0.05
 
 
-def test_edge_joins_through_a_loop_closure_when_map_registration_fails(two_laps) -> None:
-    """Map-to-map registration made impossible: a verified fragment pair still joins the edge."""
-    frags, ts_gt, G = two_laps
+def _laps_as_two_edges(frags: list) -> tuple[list, list]:
+    """The first lap as edge ``a``, the second as edge ``b`` in its own frame (no prior)."""
     half = len(frags) // 2
     T0 = frags[half].T_edge_frag
     lap1 = [f.model_copy(update={"edge_id": "a"}) for f in frags[:half]]
@@ -144,6 +189,13 @@ def test_edge_joins_through_a_loop_closure_when_map_registration_fails(two_laps)
         )
         for f in frags[half:]
     ]
+    return lap1, lap2
+
+
+def test_edge_joins_through_a_loop_closure_when_map_registration_fails(two_laps) -> None:
+    """Map-to-map registration made impossible: a verified fragment pair still joins the edge."""
+    frags, ts_gt, G = two_laps
+    lap1, lap2 = _laps_as_two_edges(frags)
     params = CloudParams()
     params.registration.min_fitness = 1.0  # no map registration can pass
     cf = CloudFusion(params)
@@ -156,6 +208,35 @@ def test_edge_joins_through_a_loop_closure_when_map_registration_fails(two_laps)
     assert cf.edges["b"].joined
     assert any(j.success and j.result.reason.startswith("loop closure") for j in cf.joins)
     assert any(lc.get("join") and lc["verified"] for lc in cf.loops)
+    ts, T, ids = cf.trajectory()
+    assert set(ids) == {"a", "b"} and len(ts) == 120
+    assert ate(ts, T, ts_gt, G).ate_rmse_m < 0.05
+
+
+def test_deferred_join_fuses_the_edge_map_a_fragment_at_a_time(two_laps) -> None:
+    """In the service's mode a join verified behind the fast path queues the joined edge's
+    fragments for the world one at a time (the fast path never fuses a whole map at once)."""
+    frags, ts_gt, G = two_laps
+    lap1, lap2 = _laps_as_two_edges(frags)
+    params = CloudParams()
+    params.registration.min_fitness = 1.0  # joins by loop closure only
+    cf = CloudFusion(params)
+    cf.defer_verification = True
+    for f in lap1 + lap2:
+        cf.add_fragment(f)
+    assert not cf.edges["b"].joined and cf.fragments_fused_world == len(lap1)
+    while not cf.edges["b"].joined and (job := cf.pop_job("join")) is not None:
+        cf.apply_job(cf.compute_job(job))
+    assert cf.edges["b"].joined
+    # The anchor fragment is in the world at once, the rest wait; the trajectory has them all.
+    assert cf.fragments_fused_world == len(lap1) + 1 and cf.join_backlog == len(lap2) - 1
+    assert len(cf.trajectory()[0]) == 120
+    assert cf.fuse_joined_pending(1) == 1 and cf.join_backlog == len(lap2) - 2
+    cf.drain_jobs()
+    assert cf.join_backlog == 0 and cf.verify_backlog == 0
+    assert cf.fragments_fused_world == len(frags)
+    cf.optimise()
+    cf.refuse_pending(None)
     ts, T, ids = cf.trajectory()
     assert set(ids) == {"a", "b"} and len(ts) == 120
     assert ate(ts, T, ts_gt, G).ate_rmse_m < 0.05
