@@ -273,7 +273,11 @@ class FragmentVolume:
             return empty_block_set(p.voxel_size_m, p.block_resolution, p.sdf_trunc_m)
         if only_keys is None:
             buf = hm.active_buf_indices().numpy().astype(np.int64)
-            buf.sort()
+            # Ordered by key, not by buffer slot: slots depend on the order Open3D's threads
+            # activated blocks in and on the slots earlier fragments freed (``reset`` reuses
+            # them), keys do not, so a fragment's bytes are the same run after run.
+            keys = hm.key_tensor().numpy()[buf]
+            buf = buf[np.argsort(encode_keys(keys), kind="stable")]
         else:
             keys = np.asarray(only_keys)
             if keys.ndim != 2 or keys.shape[1] != 3:
@@ -299,13 +303,21 @@ class FragmentVolume:
         return mesh
 
     def reset(self) -> None:
-        """Empty the volume for the next fragment.
+        """Empty the volume for the next fragment, keeping its memory.
 
-        A fresh grid (rather than erasing keys) because Open3D reuses erased buffers without
-        zeroing them, and integrating into stale voxels would leak the last fragment in.
+        Why not a fresh grid: Open3D zero-fills the whole initial block buffer when a grid is
+        made (84 MB, ~50 ms here, holding the GIL), once per fragment. Erased blocks' buffers are
+        reused by later activations *without* being zeroed, so the slots in use are zeroed here
+        first (one contiguous prefix covering every slot in use), which leaves the
+        grid exactly as a fresh one would integrate and extract.
         """
-        p = self.params
-        self._vbg = make_voxel_block_grid(p.voxel_size_m, p.block_resolution, p.block_count)
+        hm = self._vbg.hashmap()
+        if hm.size():
+            buf = hm.active_buf_indices().numpy().astype(np.int64)
+            top = int(buf.max()) + 1
+            for name in _ATTR_NAMES:
+                self._vbg.attribute(name).numpy()[:top] = 0
+            hm.erase(_keys_tensor(hm.key_tensor().numpy()[buf]))
         self._touched_codes = np.zeros(0, dtype=np.int64)
         self._frames = 0
         self._has_color = False

@@ -31,8 +31,13 @@ class TrackingParams(BaseModel):
     """Odometry settings (the ``edge.tracking`` config section)."""
 
     method: Literal["hybrid", "point_to_plane", "intensity"] = "hybrid"
-    # Iterations per pyramid level, coarsest level first (Open3D's convention).
-    iterations_per_level: list[int] = Field(default_factory=lambda: [10, 5, 3], min_length=1)
+    # Iterations per pyramid level, coarsest level first (Open3D's convention). The finest
+    # level costs most (~2.5 ms an iteration at 320x240 here, against ~0.3 at 80x60) but it is
+    # what the ATE needs: on 7-Scenes, 300 frames, [10, 5, 1] 3.5 cm, [10, 5, 2] 2.8 cm,
+    # [10, 5, 3] 2.3-2.6 cm (runs differ: Open3D's threaded sums), [10, 5, 4] 2.25 cm; a
+    # fourth, coarser level is worse (5.4 cm). [10, 5, 4] keeps the ATE below Open3D's
+    # dense SLAM loop (2.46 cm) with a margin, for ~3 ms a frame.
+    iterations_per_level: list[int] = Field(default_factory=lambda: [10, 5, 4], min_length=1)
     depth_max_m: float = Field(4.0, gt=0)
     depth_diff_m: float = Field(0.07, gt=0)
     min_fitness: float = Field(0.25, ge=0, le=1)

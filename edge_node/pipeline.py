@@ -16,8 +16,10 @@ closed fragment's blocks go through the edge cache (:mod:`edge_node.cache`).
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,9 +63,11 @@ class EdgeParams(BaseModel):
     # saves ~10 % of a 7-Scenes fragment against 0.5. Geometry (F-score) does not depend on it.
     color_band: float = Field(0.375, gt=0, le=1)
     # TSDF on the wire in steps of this many int8 units (still int8): the error is at most
-    # step/2 of 1/127 of sdf_trunc_m (step 4 at 8 cm: 1.26 mm, 0.063 voxel, well under Kinect
-    # noise) and the zstd-compressed TSDF shrinks ~18 % (7-Scenes). 1 keeps every level.
-    tsdf_step: int = Field(4, ge=1, le=16)
+    # step/2 of 1/127 of sdf_trunc_m (step 6 at 8 cm: 1.9 mm, 0.094 voxel, well under Kinect
+    # noise of ~1 cm at 2 m). 7-Scenes, 300 frames: 4.63 MB at step 4, 4.54 MB at 6 (the
+    # fragments fall to 0.985 % of raw RGB-D); the cloud mesh's F-score does not move.
+    # 1 keeps every level.
+    tsdf_step: int = Field(6, ge=1, le=16)
     # Integrate at this width (input halved while wider; 0 = input resolution).
     integrate_width_px: int = Field(320, ge=0)
     # Keyframe selection for fusion: integrate a frame when it moved this far from the last
@@ -182,6 +186,9 @@ class EdgeStats:
     cache_accesses: int = 0
     cache_hits: int = 0
     cache_bytes_saved_raw: int = 0
+    # Thread CPU seconds of the fragment closes run in a worker thread: not in the calling
+    # thread's CPU time, so an energy model that times the caller adds them (services.edge).
+    background_cpu_s: float = 0.0
     # The last frames' times only: a long run must not grow the edge's memory.
     frame_ms: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
     stage_ms: dict[str, float] = field(default_factory=dict)  # accumulated per stage
@@ -236,6 +243,7 @@ class EdgePipeline:
         self._int_scale: int | None = None
         self._K_int = self.K
         self._open: _OpenFragment | None = None
+        self._spare: FragmentVolume | None = None  # the next fragment's (empty) volume
         self._next_seq = 0
         self.T_edge_cam_last = np.eye(4)
 
@@ -243,13 +251,23 @@ class EdgePipeline:
         """Consume one frame; returns the fragments it closed (zero or one)."""
         t0 = time.perf_counter()
         out: list[Fragment] = []
+        closing: Callable[[], Fragment] | None = None
         if self._open is not None:
             if len(self._open.indices) >= self.params.fragment_frames:
-                out.append(self._close(final=False))
+                closing = self._close_in_background()
             elif self._moved_far(self._open.T_frag_cam[-1]):
-                out.append(self._close(final=False))
+                closing = self._close_in_background()
                 self.stats.fragments_motion_closed += 1
+        try:
+            self._track_and_fuse(frame, out)
+        finally:
+            if closing is not None:
+                out.insert(0, closing())  # the earlier fragment first, as if closed in line
+        t3 = time.perf_counter()
+        self.stats.frame_ms.append((t3 - t0) * 1e3)
+        return out
 
+    def _track_and_fuse(self, frame: RGBDFrame, out: list[Fragment]) -> None:
         t_track = time.perf_counter()  # closing a fragment is counted as "pack", not here
         res = self.tracker.track(frame.color, frame.depth_m)
         t1 = time.perf_counter()
@@ -316,8 +334,6 @@ class EdgePipeline:
         self.stats.add_stage("features", (t3 - t2) * 1e3)
         self.stats.frames += 1
         self.stats.frames_recovered += int(res.recovered)
-        self.stats.frame_ms.append((t3 - t0) * 1e3)
-        return out
 
     def _moved_far(self, T_frag_cam: np.ndarray) -> bool:
         p = self.params
@@ -380,20 +396,79 @@ class EdgePipeline:
         self._next_seq = int(next_seq)
 
     def _close(self, final: bool, frames_total: int | None = None) -> Fragment:
-        t0 = time.perf_counter()
-        frag = self._open
+        """Close the open fragment now, in this thread."""
+        frag, vol = self._open, self.volume
         assert frag is not None
-        blocks = self.volume.extract_blocks()
+        self._open = None
+        ft = (frames_total if frames_total is not None else self.stats.frames) if final else None
+        return self._account(self._pack(frag, vol, final, ft))
+
+    def _close_in_background(self) -> Callable[[], Fragment]:
+        """Start closing the open fragment in a worker thread; returns a join that yields it.
+
+        Why: packing a fragment (gathering ~100 MB of voxels, quantising, hashing for the cache,
+        zeroing the grid for reuse) takes tens of milliseconds that would stall the frame that
+        triggers it. Open3D's odometry, numpy's copies and hashlib release the GIL, so on two
+        cores the pack runs while that frame is tracked. The frame fuses into a second volume;
+        ``process`` joins before it returns, so the fragment comes out of the same call, in the
+        same order and with the same content as a close in line (the cache and the closed
+        volume are touched by the worker alone meanwhile).
+        """
+        frag, vol = self._open, self.volume
+        assert frag is not None
+        self._open = None
+        self.volume = self._spare if self._spare is not None else FragmentVolume(self.params.fusion)
+        self._spare = None
+        box: list[object] = []
+
+        cpu_s = [0.0]
+
+        def work() -> None:
+            c0 = time.thread_time()
+            try:
+                box.append(self._pack(frag, vol, False, None))
+            except BaseException as e:  # re-raised in the caller's thread by join()
+                box.append(e)
+            finally:
+                cpu_s[0] = time.thread_time() - c0
+
+        th = threading.Thread(target=work, name=f"edgerecon-pack-{frag.seq}", daemon=True)
+        th.start()
+
+        def join() -> Fragment:
+            th.join()
+            self._spare = vol  # reset by the worker: the next fragment's volume
+            self.stats.background_cpu_s += cpu_s[0]
+            r = box[0]
+            if isinstance(r, BaseException):
+                raise r
+            assert isinstance(r, _Packed)
+            return self._account(r)
+
+        return join
+
+    def _account(self, p: _Packed) -> Fragment:
+        """Counters of a packed fragment (main thread only)."""
+        self.stats.cache_accesses += p.accesses
+        self.stats.cache_hits += p.hits
+        self.stats.cache_bytes_saved_raw += p.bytes_saved_raw
+        self.stats.fragments += 1
+        self.stats.add_stage("pack", p.pack_ms)
+        return p.msg
+
+    def _pack(
+        self, frag: _OpenFragment, volume: FragmentVolume, final: bool, frames_total: int | None
+    ) -> _Packed:
+        """The fragment's message from its volume, which is left empty (reset) for reuse."""
+        t0 = time.perf_counter()
+        blocks = volume.extract_blocks()
         q = quantise(blocks)
         far = np.abs(q.tsdf_q.astype(np.int16)) >= round(self.params.color_band * 127)
         q.color_q[far] = 0
         q.tsdf_q = step_tsdf(q.tsdf_q, self.params.tsdf_step)
         split = self.cache.split(frag.seq, q)
-        self.stats.cache_accesses += len(q.keys)
-        self.stats.cache_hits += split.hits
-        self.stats.cache_bytes_saved_raw += split.bytes_saved_raw
         refs = split.ref_keys.shape[0] > 0
-        q = split.send
+        sent = split.send
         if frag.kp_xyz:
             kp_xyz = np.concatenate(frag.kp_xyz)
             kp_desc = np.concatenate(frag.kp_desc)
@@ -408,10 +483,10 @@ class EdgePipeline:
             voxel_size_m=blocks.voxel_size_m,
             block_resolution=blocks.block_resolution,
             sdf_trunc_m=blocks.sdf_trunc_m,
-            block_keys=q.keys.astype(np.int32),
-            tsdf_q=q.tsdf_q,
-            weight_q=q.weight_q,
-            color_q=q.color_q,
+            block_keys=sent.keys.astype(np.int32),
+            tsdf_q=sent.tsdf_q,
+            weight_q=sent.weight_q,
+            color_q=sent.color_q,
             T_edge_frag=frag.T_edge_frag,
             frame_indices=np.asarray(frag.indices, np.int64),
             frame_timestamps_s=np.asarray(frag.timestamps, np.float64),
@@ -420,15 +495,23 @@ class EdgePipeline:
             descriptors=kp_desc,
             keypoint_frame=kp_frame,
             final=final,
-            frames_total=(frames_total if frames_total is not None else self.stats.frames) if final else None,
+            frames_total=frames_total if final else None,
             tracking_lost_frames=frag.lost,
             created_unix_s=time.time(),
             cached_block_keys=split.ref_keys if refs else None,
             cached_block_src_seq=split.ref_src_seq if refs else None,
             cached_block_src_keys=split.ref_src_keys if refs else None,
         )
-        self.volume.reset()
-        self._open = None
-        self.stats.fragments += 1
-        self.stats.add_stage("pack", (time.perf_counter() - t0) * 1e3)
-        return msg
+        volume.reset()
+        return _Packed(msg, len(q.keys), split.hits, split.bytes_saved_raw, (time.perf_counter() - t0) * 1e3)
+
+
+@dataclass
+class _Packed:
+    """A packed fragment and the counters its packing produced (applied by the main thread)."""
+
+    msg: Fragment
+    accesses: int
+    hits: int
+    bytes_saved_raw: int
+    pack_ms: float

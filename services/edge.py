@@ -731,8 +731,10 @@ class EdgeNode(Node):
 
     def _local(self, frame: Any) -> None:
         t0, c0 = time.perf_counter(), time.thread_time()
+        bg0 = self.pipeline.stats.background_cpu_s  # a fragment closed in a worker thread
         frags = self.pipeline.process(frame)
-        self.exec_cpu_s += (time.thread_time() - c0) / self.throttle.share
+        cpu_s = time.thread_time() - c0 + self.pipeline.stats.background_cpu_s - bg0
+        self.exec_cpu_s += cpu_s / self.throttle.share
         self.throttle.after(time.perf_counter() - t0)
         dt_ms = (time.perf_counter() - t0) * 1e3
         self.local_ms.append(dt_ms)

@@ -15,7 +15,8 @@ relayed fragment is durable once the cloud acks it), so that when this node goes
 re-process exactly the packets that are in no stored fragment, from that pose, numbering its
 fragments on from there: no frame lost, none fused twice.
 
-Execution time for the energy model is this thread's CPU time (``time.thread_time``), not wall
+Execution time for the energy model is this thread's CPU time (``time.thread_time``, plus the
+fragment closes the pipeline runs on its worker thread), not wall
 time: on a shared host the emulated nodes (edges, peer, cloud) take the same cores in turn, and
 a frame's wall time grows with whatever else runs, not with its own work (measured here: 40
 frames of the 160×120 room, 1.2 s of thread CPU alone and with two busy-loop processes beside
@@ -65,6 +66,7 @@ class OffloadWorkers:
         self._on_fragment = on_fragment
         self._callback_s = 0.0
         self._callback_cpu_s = 0.0
+        self._background_cpu_s = 0.0  # fragment closes on the pipelines' worker threads
         self.log = log
         self.resume_seq = resume_seq or (lambda _edge_id: None)
         self.sessions: dict[str, OffloadSession] = {}
@@ -99,14 +101,17 @@ class OffloadWorkers:
         this message.
         """
         t0, c0 = time.perf_counter(), time.thread_time()
-        cb0, cbc0 = self._callback_s, self._callback_cpu_s
+        cb0, cbc0, bg0 = self._callback_s, self._callback_cpu_s, self._background_cpu_s
         try:
             if isinstance(msg, FramePacket):
                 return self.packet(msg)
             return self.end(msg)
         finally:
             self.last_wall_busy_s = max(0.0, time.perf_counter() - t0 - (self._callback_s - cb0))
-            self.last_busy_s = max(0.0, time.thread_time() - c0 - (self._callback_cpu_s - cbc0))
+            self.last_busy_s = max(
+                0.0,
+                time.thread_time() - c0 - (self._callback_cpu_s - cbc0) + (self._background_cpu_s - bg0),
+            )
             self.wall_busy_s += self.last_wall_busy_s
             self.busy_s += self.last_busy_s
 
@@ -134,7 +139,9 @@ class OffloadWorkers:
             w.gaps += abs(pkt.seq - w.next_packet)
         w.next_packet = pkt.seq + 1
         t0 = time.perf_counter()
+        bg0 = w.pipeline.stats.background_cpu_s  # a fragment closed in a worker thread
         frags = w.pipeline.process(frame)
+        self._background_cpu_s += w.pipeline.stats.background_cpu_s - bg0
         self.frame_ms.append((time.perf_counter() - t0) * 1e3)
         for frag in frags:
             self.on_fragment(frag)

@@ -182,3 +182,22 @@ def test_tsdf_step_error_is_bounded() -> None:
             np.sign(s[np.abs(q.astype(np.int16)) > step]) == np.sign(q[np.abs(q.astype(np.int16)) > step])
         )
     assert len(np.unique(step_tsdf(q, 4))) <= 65
+
+
+def test_fragments_closed_in_the_background_come_out_in_order_and_are_timed(room: SyntheticSource) -> None:
+    """A fragment closed on the worker thread comes out of the same ``process`` call, in
+    sequence, covering every frame once; its CPU time is counted apart (the caller's thread
+    time does not include it, and the energy model adds it)."""
+    pipe = EdgePipeline("e0", room.intrinsics, EdgeParams(fragment_frames=8, orb_features=0))
+    out = []
+    for i in range(8):
+        out += pipe.process(room.frame(i))
+    assert out == [] and pipe.stats.background_cpu_s == 0.0
+    for i in range(8, 24):
+        out += pipe.process(room.frame(i))
+    assert [f.seq for f in out] == [0, 1] and pipe.stats.background_cpu_s > 0.0
+    last = pipe.finish()
+    assert last is not None and last.seq == 2
+    frames = np.concatenate([f.frame_indices for f in [*out, last]])
+    np.testing.assert_array_equal(frames, np.arange(24))
+    assert all(f.block_keys.shape[0] > 0 for f in [*out, last])

@@ -277,6 +277,26 @@ def test_fragment_bookkeeping_budget_clamp_reset() -> None:
         FusionParams(voxel_size_m=0.02, sdf_trunc_m=0.01)
 
 
+def test_reset_volume_extracts_exactly_like_a_fresh_one() -> None:
+    """``reset`` reuses the grid's memory: stale voxels of the last fragment must not leak in."""
+    reused = FragmentVolume(PARAMS)
+    for T in sphere_views(SPHERE_C, [0.0, 30.0]):  # a first fragment, then reset
+        reused.integrate(render_sphere(T, SPHERE_C, SPHERE_R), np.full((H, W, 3), 90, np.uint8), K, T)
+    before = reused.block_count()
+    reused.reset()
+    fresh = FragmentVolume(PARAMS)
+    # The second fragment overlaps part of the first one's blocks and adds new ones.
+    for T in sphere_views(SPHERE_C, [20.0, -30.0]):
+        depth = render_sphere(T, SPHERE_C, SPHERE_R)
+        color = np.full((H, W, 3), 200, np.uint8)
+        assert reused.integrate(depth, color, K, T) == fresh.integrate(depth, color, K, T)
+    a, b = reused.extract_blocks(), fresh.extract_blocks()
+    assert before > 0 and len(a) == len(b) > 0
+    assert np.array_equal(encode_keys(a.keys), np.sort(encode_keys(a.keys)))  # ordered by key
+    for name in ("keys", "tsdf", "weight", "color"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
 # ---------------------------------------------------------------- global model
 def _global() -> GlobalTSDF:
     return GlobalTSDF(PARAMS.voxel_size_m, PARAMS.block_resolution, PARAMS.sdf_trunc_m, block_count=20000)

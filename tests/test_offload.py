@@ -302,15 +302,19 @@ def test_busy_time_is_thread_cpu_not_wall_nor_the_fragment_callback() -> None:
 
             sess.pipeline.process = waiting_process  # type: ignore[method-assign]
         c0, b0, wb0 = time.thread_time(), w.busy_s, w.wall_busy_s
+        bg0 = sess.pipeline.stats.background_cpu_s
         w.handle(pkt)
         cpu = time.thread_time() - c0
+        # A fragment closed on the pipeline's worker thread: its CPU is this node's, not ours.
+        bg = sess.pipeline.stats.background_cpu_s - bg0
         assert w.last_busy_s == pytest.approx(w.busy_s - b0)
         assert w.last_wall_busy_s == pytest.approx(w.wall_busy_s - wb0)
-        assert w.last_wall_busy_s >= 0.1 + w.last_busy_s - 1e-3  # the sleep is wall time only
-        assert w.last_busy_s <= cpu + 1e-6
+        assert w.last_wall_busy_s >= 0.1 + (w.last_busy_s - bg) - 1e-3  # the sleep is wall time only
+        assert w.last_busy_s <= cpu + bg + 1e-6
     assert w.frames_received == 6
     # The callback ran (fragments of two frames) but its CPU is not this node's busy time.
-    assert w._callback_cpu_s > 0 and w.busy_s < w.wall_busy_s - 0.5
+    bg_total = w.sessions["edge0"].pipeline.stats.background_cpu_s
+    assert w._callback_cpu_s > 0 and w.busy_s - bg_total < w.wall_busy_s - 0.5
 
 
 # --- the real services as processes ------------------------------------------------------------
