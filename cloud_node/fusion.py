@@ -209,6 +209,9 @@ class CloudFusion:
         self.verify_seconds = 0.0
         self._newly_fused: list[tuple[str, int]] = []  # fused into the world since take_newly_fused
         self._to_world: deque[tuple[str, int]] = deque()  # joined edges' fragments not yet fused
+        # Verdicts computed while one of their fragments waited in _to_world: applied once both
+        # are in the world (their pair is marked tried, so they would not be verified again).
+        self._parked: list[VerifyJob] = []
 
     # -- ingest ------------------------------------------------------------------------------
     def _new_grid(self) -> GlobalTSDF:
@@ -389,12 +392,17 @@ class CloudFusion:
         job.seconds = time.perf_counter() - t0
         return job
 
-    def apply_job(self, job: VerifyJob) -> None:
-        """Put a computed verdict into the map (fusion thread): a loop edge, or a join."""
+    def apply_job(self, job: VerifyJob, *, parked: bool = False) -> None:
+        """Put a computed verdict into the map (fusion thread): a loop edge, or a join.
+
+        ``parked``: a verdict applied again once its fragments reached the world (its time was
+        counted the first time).
+        """
         res = job.result
         if res is None:
             raise ValueError(f"verify job {job.a} ~ {job.b} was not computed")
-        self.verify_seconds += job.seconds
+        if not parked:
+            self.verify_seconds += job.seconds
         ra = self.edges[job.a[0]].fragments[job.a[1]]
         rb = self.edges[job.b[0]].fragments[job.b[1]]
         em_b = self.edges[job.b[0]]
@@ -402,8 +410,10 @@ class CloudFusion:
             self._apply_join_by_loop(ra, rb, job.score, res, job.seconds)
             return
         # A loop between world fragments (or a join candidate whose edge joined meanwhile:
-        # its verdict is a plain loop now, for the robust optimiser to weigh).
+        # its verdict is a plain loop now, for the robust optimiser to weigh). A fragment of a
+        # just-joined edge may still wait for the world: the verdict waits with it.
         if ra.T_world_frag is None or rb.T_world_frag is None:
+            self._parked.append(job)
             return
         entry = {
             "a": list(job.a),
@@ -568,6 +578,16 @@ class CloudFusion:
             if rec.T_fused is None:
                 self._fuse_world(em, rec)
                 done += 1
+        if self._parked:
+            waiting = []
+            for job in self._parked:
+                ra = self.edges[job.a[0]].fragments[job.a[1]]
+                rb = self.edges[job.b[0]].fragments[job.b[1]]
+                if ra.T_world_frag is None or rb.T_world_frag is None:
+                    waiting.append(job)
+                else:
+                    self.apply_job(job, parked=True)
+            self._parked = waiting
         return done
 
     def _surface(self, rec: FragmentRecord) -> o3d.geometry.PointCloud:

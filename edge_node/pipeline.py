@@ -437,11 +437,11 @@ class EdgePipeline:
 
         def join() -> Fragment:
             th.join()
-            self._spare = vol  # reset by the worker: the next fragment's volume
             self.stats.background_cpu_s += cpu_s[0]
             r = box[0]
             if isinstance(r, BaseException):
-                raise r
+                raise r  # (the volume may not have been reset: it is not reused)
+            self._spare = vol  # reset by the worker: the next fragment's volume
             assert isinstance(r, _Packed)
             return self._account(r)
 

@@ -352,9 +352,10 @@ class CloudNode(Node):
     def _slow_loop(self) -> None:
         """Worker thread: verifies loop candidates and registers maps (no map mutation here).
 
-        Runs at a lower priority (nice ``cloud.slow_path_nice``; Open3D's threads it starts inherit it),
-        so on a CPU shared with edges the fast path gets the cores first and the slow path takes
-        what is left, falling behind (and shedding) rather than delaying the mesh.
+        Runs at a lower priority (this thread at nice ``cloud.slow_path_nice``; Open3D's pool
+        threads keep theirs), so on a CPU shared with edges the fast path gets the cores first
+        and the slow path takes what is left, falling behind (and shedding) rather than delaying
+        the mesh.
         """
         # Not Linux, or not permitted: same priority, and it still works.
         with contextlib.suppress(OSError, AttributeError):
@@ -396,7 +397,7 @@ class CloudNode(Node):
             self._slow_in_flight -= 1
             t0 = time.perf_counter()
             if isinstance(item, BaseException):
-                self.log.error("slow-path job failed: %r", item)
+                self.log.error("slow-path job failed: %r", item, exc_info=item)
             elif isinstance(item, RegisterJob):
                 if any(ev.success for ev in self.fusion.apply_register(item)):
                     self._dirty = True
@@ -436,6 +437,9 @@ class CloudNode(Node):
         candidate, and register unjoined edges until nothing changes."""
         while self._slow_in_flight:
             if not self._collect_slow():
+                if self.stop.is_set():  # the worker has exited: the job it had not taken is lost
+                    self.log.warning("stopping: %d slow-path job(s) not finished", self._slow_in_flight)
+                    break
                 time.sleep(0.01)
         while True:
             t0 = time.perf_counter()

@@ -157,7 +157,7 @@ class CloudSection(BaseModel):
         ge=0,
         le=19,
         description="nice of the worker that verifies loop candidates and registers maps "
-        "(behind the fast path; join checks run at the default priority)",
+        "(behind the fast path; join checks go back to the default priority where permitted)",
     )
     profile: str = Field("bench-host", description="device profile; cloud-gpu-server for a real cloud")
     params: CloudParams = Field(default_factory=CloudParams)

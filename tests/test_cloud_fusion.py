@@ -231,9 +231,17 @@ def test_deferred_join_fuses_the_edge_map_a_fragment_at_a_time(two_laps) -> None
     # The anchor fragment is in the world at once, the rest wait; the trajectory has them all.
     assert cf.fragments_fused_world == len(lap1) + 1 and cf.join_backlog == len(lap2) - 1
     assert len(cf.trajectory()[0]) == 120
+    # Join candidates verified while their fragment still waits for the world are kept (their
+    # pair is marked tried, so a dropped verdict would be lost) and become loops once it is in.
+    while (job := cf.pop_job("join")) is not None:
+        cf.apply_job(cf.compute_job(job))
+    parked = [(j.a, j.b) for j in cf._parked]
+    assert parked, "some verdicts must have waited for their fragment"
     assert cf.fuse_joined_pending(1) == 1 and cf.join_backlog == len(lap2) - 2
     cf.drain_jobs()
-    assert cf.join_backlog == 0 and cf.verify_backlog == 0
+    assert cf.join_backlog == 0 and cf.verify_backlog == 0 and not cf._parked
+    logged = {(tuple(lc["a"]), tuple(lc["b"])) for lc in cf.loops}
+    assert set(parked) <= logged
     assert cf.fragments_fused_world == len(frags)
     cf.optimise()
     cf.refuse_pending(None)
