@@ -138,11 +138,12 @@ def run(
 ) -> None:
     """Reconstruct a dataset with router, scheduler, cloud and N edges as processes on this machine."""
     from edge_node.sources import SourceError, open_source
+    from services.orchestrator import recording_of
 
     run_over = {"quiet": quiet, **({"tls": True} if tls else {}), **({"seal": True} if seal else {})}
     settings = _settings(config, {"run": run_over})
     try:
-        n_frames = len(open_source(dataset))
+        n_frames = len(open_source(recording_of(dataset)))
     except SourceError as e:
         _fail(str(e))
     if n_frames < edges:

@@ -49,7 +49,8 @@ import zenoh
 
 from edge_node.offload import FrameDecodeError, decode_frame, encode_frame
 from edge_node.pipeline import EdgePipeline
-from edge_node.sources import open_source
+from edge_node.sources import SourceError, open_source
+from edge_node.sources.live import is_live_spec, open_live
 from proto import (
     Ack,
     Decision,
@@ -73,6 +74,9 @@ from services.runtime import BLOCK, Node, cpu_load
 
 # Size of the link probes an edge sends once at start (large enough to be timed).
 PROBE_BYTES = 32 * 1024
+# How long a stopped live edge waits for its last fragments' acks before it exits (within a
+# container runtime's stop grace period, 10 s by default).
+LIVE_STOP_DRAIN_S = 5.0
 # How often an offload session's end is re-sent while the target has not answered.
 END_RESEND_S = 3.0
 
@@ -217,7 +221,22 @@ class EdgeNode(Node):
         super().__init__(settings, es.id, es.profile)
         if es.cpu_affinity:
             os.sched_setaffinity(0, set(es.cpu_affinity))
-        self.source = open_source(es.dataset, start=es.start, stop=es.stop, stride=es.stride)
+        # A live source (a camera, or a recording replayed like one) delivers frames in real time
+        # and drops those the edge is too slow for; it has no length: its stream ends when the
+        # device stops or this node is stopped.
+        self.live = is_live_spec(es.dataset)
+        part = {"start": es.start, "stop": es.stop, "stride": es.stride}
+        self.source: Any
+        if self.live:
+            self.source = open_live(es.dataset, source_kwargs=part)
+            if not self.source.has_depth:
+                self.source.close()
+                raise SourceError(
+                    f"{es.dataset} delivers colour only: the edge tracks and fuses depth "
+                    "(use an RGB-D device: realsense, k4a, or replay:PATH of an RGB-D recording)"
+                )
+        else:
+            self.source = open_source(es.dataset, **part)
         self.pipeline = EdgePipeline(es.id, self.source.intrinsics, es.params)
         self.device = load_profile(es.profile)
         self.limits = settings.limits()
@@ -252,7 +271,8 @@ class EdgeNode(Node):
         self.decisions_received = 0
         self.last_decision_unix_s: float | None = None
         self.fallbacks = 0
-        self.frames_total = 0 if es.serve_only else len(self.source)
+        # None: not known ahead (a live stream).
+        self.frames_total: int | None = 0 if es.serve_only else (None if self.live else len(self.source))
         self.frames_done = 0
         self.frames_seen = 0
         self.frames_dropped = 0
@@ -779,8 +799,8 @@ class EdgeNode(Node):
             self.fallbacks += 1
 
     def _frames_behind(self) -> int:
-        if not self.settings.edge.realtime or self.t_run_end is not None:
-            return 0
+        if not self.settings.edge.realtime or self.t_run_end is not None or self.frames_total is None:
+            return 0  # (a live source drops what we miss itself: nothing queues behind)
         due = (time.time() - self.t_run_start - self._pace_offset_s) * self.source.fps_hz
         return max(0, min(self.frames_total, int(due)) - self.frames_seen)
 
@@ -818,7 +838,7 @@ class EdgeNode(Node):
             fragment_bytes_per_frame=self.fragment_bytes / n_local
             if n_local >= 10 and self.fragment_bytes
             else None,
-            frames_left=max(0, self.frames_total - self.frames_seen),
+            frames_left=None if self.frames_total is None else max(0, self.frames_total - self.frames_seen),
             lan_rate_bps=self.lan_rate_bps,
         )
         self.publish_telemetry(tel)
@@ -858,13 +878,14 @@ class EdgeNode(Node):
             self._probe_links()
         self.every(self.settings.telemetry_interval_s, self._telemetry)
         self.every(min(0.5, self.settings.edge.ack_timeout_s / 2), self._resend_due)
-        period = 1.0 / self.source.fps_hz if self.settings.edge.realtime else 0.0
+        # A live source paces itself (and drops late frames); a recording is paced here.
+        period = 1.0 / self.source.fps_hz if self.settings.edge.realtime and not self.live else 0.0
         for frame in [] if self.settings.edge.serve_only else self.source:
             if self.stop.is_set():
                 break
             keep = self._pace(period)
             self.frames_seen += 1
-            last = self.frames_seen >= self.frames_total
+            last = self.frames_total is not None and self.frames_seen >= self.frames_total
             if not keep and not last:  # the last frame is never dropped: it closes the stream
                 self.frames_dropped += 1
                 continue
@@ -887,7 +908,10 @@ class EdgeNode(Node):
                 self._local(frame)
             self._last_frame = frame
             self.frames_done += 1
-        stopped_early = self.stop.is_set() and self.frames_seen < self.frames_total
+        # A live stream ends when it is stopped; a recording stopped short is left open.
+        stopped_early = (
+            self.stop.is_set() and self.frames_total is not None and self.frames_seen < self.frames_total
+        )
         if stopped_early:
             # A short stream must not be closed as if complete: it is replayed when we restart.
             self.log.warning(
@@ -903,9 +927,15 @@ class EdgeNode(Node):
             else:
                 self.log.error("the source ended early, after a handover: the stream's end is not marked")
         self.t_run_end = time.time()
+        if self.live:
+            self.source.close()  # release the device
         self.state = "draining"
-        deadline = time.time() + self.settings.edge.drain_timeout_s
-        while not self.stop.is_set() and time.time() < deadline:
+        drain_s = self.settings.edge.drain_timeout_s
+        stopped_live = self.live and self.stop.is_set()
+        if stopped_live:  # a camera stopped: its last fragments get a short while to be acked
+            drain_s = min(drain_s, LIVE_STOP_DRAIN_S)
+        deadline = time.time() + drain_s
+        while (stopped_live or not self.stop.is_set()) and time.time() < deadline:
             if not len(self.outbox):
                 break
             self._serve_peers(wait_s=0.1)
@@ -950,6 +980,8 @@ class EdgeNode(Node):
             "frames_total": self.frames_total,
             "frames_done": self.frames_done,
             "frames_dropped": self.frames_dropped,
+            # Dropped by a live source while the edge was busy (a camera does not wait).
+            "frames_dropped_source": self.source.frames_dropped if self.live else 0,
             "frames_integrated": st.frames_integrated,
             "frames_skipped": st.frames_skipped,
             # The edge cache (delta updates): H = hits / accesses over the blocks of closed fragments.

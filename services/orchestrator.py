@@ -29,6 +29,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from edge_node.sources import SourceError, open_source
+from edge_node.sources.live import is_live_spec, replay_recording
 from proto import Keys, NodeStatus, decode
 from services.config import Settings, write_settings
 from services.runtime import query_statuses, zenoh_config
@@ -65,6 +66,24 @@ def edge_parts(n_frames: int, n_edges: int, edge_frames: list[int] | None) -> li
         raise ValueError(f"run.edge_frames {edge_frames} must sum to 1..{n_frames} frames")
     bounds = np.cumsum([0, *edge_frames])
     return [(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
+
+
+def recording_of(dataset: str) -> str:
+    """The recorded dataset a run reads: the dataset itself, or the recording of a
+    ``replay:PATH[@RATE]`` spec (replayed to each edge like a live camera, dropping late frames).
+
+    A device (``camera:N``, ``realsense``, ``k4a``) has no frames to split or score: it streams
+    from the edge it is plugged into (``edgerecon serve edge`` with ``edge.dataset`` set to it).
+    """
+    if not is_live_spec(dataset):
+        return dataset
+    if str(dataset).startswith("replay:"):
+        return replay_recording(dataset)[0]
+    raise SourceError(
+        f"{dataset} is a device: run it on its edge (edgerecon serve edge, "
+        f"EDGERECON_EDGE__DATASET={dataset}); edgerecon run takes a recording, or "
+        "replay:PATH[@RATE] to play one like a camera"
+    )
 
 
 def edge_settings(base: Settings, edge_id: str, dataset: str, start: int, stop: int) -> Settings:
@@ -198,7 +217,7 @@ def run_local(
     n_edges = n_edges or settings.run.edges
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    source = open_source(dataset)
+    source = open_source(recording_of(dataset))
     n_frames = len(source)
     parts = edge_parts(n_frames, n_edges, settings.run.edge_frames)
     port = settings.run.port or free_port()
@@ -219,7 +238,8 @@ def run_local(
     base.cloud.output_dir = out_dir.resolve()
     base.cloud.store_path = (store / "fragments.sqlite").resolve()
     base.edge.spill_dir = (work / "spill").resolve()
-    if not base.edge.realtime and not {"shed_inbox_depth", "shed_all_depth"} & base.cloud.model_fields_set:
+    recorded = not base.edge.realtime and not is_live_spec(dataset)
+    if recorded and not {"shed_inbox_depth", "shed_all_depth"} & base.cloud.model_fields_set:
         # A recorded sequence reconstructed as fast as the edges go has no camera to keep up
         # with: the cloud verifies every loop candidate (load shedding is for live streams; on
         # 7-Scenes split over 2 edges shedding cost 0.05 of F-score at 5 cm).
@@ -411,6 +431,7 @@ def build_report(
                 "energy_model",
                 "seconds",
                 "frames_dropped",
+                "frames_dropped_source",
                 "frames_to_peer",
                 "peer_frames_served",
                 "relayed_fragments",
@@ -491,7 +512,7 @@ def evaluate_run(dataset: str, run_dir: Path, console: Console) -> dict[str, Any
     from services.evaluate import evaluate
 
     try:
-        return evaluate(Path(dataset), run_dir)
+        return evaluate(Path(recording_of(dataset)), run_dir)
     except (FileNotFoundError, ValueError) as e:
         # A degenerate trajectory (a few frames, all collinear) cannot be aligned: the run itself
         # succeeded, so report.json is still written, without accuracy figures.

@@ -34,13 +34,37 @@ import numpy as np
 from .base import FrameSource, Intrinsics, RGBDFrame, SourceError, open_source
 
 __all__ = [
+    "LIVE_SOURCE_NAMES",
     "AzureKinectSource",
     "LiveSource",
     "OpenCVCameraSource",
     "PacedReplaySource",
     "RealSenseSource",
+    "is_live_spec",
     "open_live",
+    "replay_recording",
 ]
+
+# Spec names :func:`open_live` opens (``name`` or ``name:argument``).
+LIVE_SOURCE_NAMES = ("camera", "realsense", "k4a", "replay")
+
+
+def is_live_spec(spec: object) -> bool:
+    """Whether ``spec`` names a live source (``camera:0``, ``realsense``, ``k4a``, ``replay:PATH``)."""
+    return str(spec).partition(":")[0] in LIVE_SOURCE_NAMES
+
+
+def replay_recording(spec: str) -> tuple[str, float]:
+    """The recording and rate of a ``replay:PATH[@RATE]`` spec; SourceError for a malformed one."""
+    name, _, arg = str(spec).partition(":")
+    if name != "replay" or not arg:
+        raise SourceError(f"expected replay:PATH or replay:PATH@RATE, got {spec!r}")
+    path, at, rate = arg.rpartition("@") if "@" in arg else (arg, "", "")
+    try:
+        value = float(rate) if at else 1.0
+    except ValueError:
+        raise SourceError(f"replay rate must be a number, got {rate!r} in {spec!r}") from None
+    return path, value
 
 
 class LiveSource(ABC):
@@ -362,8 +386,12 @@ class PacedReplaySource(LiveSource):
         return self.source.frame(i)
 
 
-def open_live(spec: str, **kwargs: Any) -> LiveSource:
-    """A live source from a spec (see the module docstring); SourceError for an unknown one."""
+def open_live(spec: str, *, source_kwargs: dict[str, Any] | None = None, **kwargs: Any) -> LiveSource:
+    """A live source from a spec (see the module docstring); SourceError for an unknown one.
+
+    ``source_kwargs`` (``start``, ``stop``, ``stride``) select the part of a replayed recording;
+    the other keyword arguments go to the live source.
+    """
     name, _, arg = str(spec).partition(":")
     if name == "camera":
         dev: int | str = int(arg) if arg.isdigit() else (arg or 0)
@@ -375,8 +403,8 @@ def open_live(spec: str, **kwargs: Any) -> LiveSource:
     if name == "replay":
         if not arg:
             raise SourceError("replay needs a source: replay:PATH or replay:PATH@RATE")
-        path, at, rate = arg.rpartition("@") if "@" in arg else (arg, "", "")
-        return PacedReplaySource(open_source(path), float(rate) if at else 1.0, **kwargs)
+        path, rate = replay_recording(spec)
+        return PacedReplaySource(open_source(path, **(source_kwargs or {})), rate, **kwargs)
     raise SourceError(
         f"unknown live source {spec!r}; expected camera:N, realsense, k4a or replay:PATH[@RATE]"
     )
