@@ -41,7 +41,8 @@ from cloud_node.registration import (
     prepare_features,
     register_global,
 )
-from edge_node.blocks import BlockSet, QuantisedBlocks, dequantise
+from edge_node.blocks import BlockSet, QuantisedBlocks, dequantise, encode_keys
+from edge_node.cache import CacheMissError, fragment_blocks, resolve_cached_blocks, with_blocks
 from edge_node.fusion import invert_rigid
 from proto import Fragment
 
@@ -81,6 +82,12 @@ class CloudParams(BaseModel):
     # that services.evaluate applies to the mesh then fits it worse: F-score 0.843 -> 0.817.
     trajectory_interpolation: bool = Field(
         False, description="blend pose-graph corrections between consecutive fragments per frame"
+    )
+    reference_window_fragments: int = Field(
+        32,
+        ge=1,
+        description="per edge, the latest fragments whose own blocks are kept to rebuild later "
+        "fragments' edge-cache references (the edge references its last cache_window_fragments = 8)",
     )
     refuse_translation_m: float = Field(0.01, gt=0, description="re-fuse a fragment that moved more")
     refuse_rotation_deg: float = Field(0.5, gt=0)
@@ -212,8 +219,89 @@ class CloudFusion:
         # Verdicts computed while one of their fragments waited in _to_world: applied once both
         # are in the world (their pair is marked tried, so they would not be verified again).
         self._parked: list[VerifyJob] = []
+        # Edge-cache references (delta updates): the blocks each edge's latest fragments carried
+        # themselves, and fragments waiting for a fragment they reference that has not come yet.
+        self._carried: dict[str, dict[int, QuantisedBlocks]] = {}
+        self._held: dict[tuple[str, int], Fragment] = {}
+        self._held_ever: set[tuple[str, int]] = set()
+        self._resolving = False
+        self.fragments_held = 0  # ever held for a referenced fragment
+        self.fragments_refs_unresolved = 0  # fused with their own blocks only (see resolve_held)
 
     # -- ingest ------------------------------------------------------------------------------
+    def _with_references(self, frag: Fragment) -> Fragment | None:
+        """``frag`` with its edge-cache references replaced by the blocks they name (the edge
+        sends a block unchanged since an earlier fragment as a reference to it), or None when a
+        referenced fragment has not arrived yet (``frag`` is held until it has)."""
+        if frag.cached_block_keys is None:
+            return frag
+        carried = self._carried.get(frag.edge_id, {})
+        try:
+            q = resolve_cached_blocks(frag, carried.get)
+        except CacheMissError as e:
+            em = self.edges.get(frag.edge_id)
+            missing = [
+                int(s)
+                for s in np.unique(np.asarray(frag.cached_block_src_seq))
+                if em is None or int(s) not in em.fragments
+            ]
+            if missing:  # it comes later (re-sent after a loss): wait for it
+                key = (frag.edge_id, frag.seq)
+                self._held[key] = frag
+                if key not in self._held_ever:
+                    self._held_ever.add(key)
+                    self.fragments_held += 1
+                return None
+            # The fragment came but its blocks are no longer kept (or never matched): fuse what
+            # this fragment carries itself rather than lose it.
+            log.warning("fragment %s/%d: references not resolved (%s)", frag.edge_id, frag.seq, e)
+            self.fragments_refs_unresolved += 1
+            q = fragment_blocks(frag)
+        # In key order, as the edge sends blocks: the same fragment fuses the same, whole or not.
+        order = np.argsort(encode_keys(q.keys), kind="stable")
+        q = QuantisedBlocks(q.keys[order], q.tsdf_q[order], q.weight_q[order], q.color_q[order])
+        return with_blocks(frag, q)  # type: ignore[return-value]
+
+    def _remember_carried(self, frag: Fragment) -> None:
+        carried = self._carried.setdefault(frag.edge_id, {})
+        carried[int(frag.seq)] = fragment_blocks(frag)
+        newest = max(carried)
+        for s in [s for s in carried if s <= newest - self.params.reference_window_fragments]:
+            del carried[s]
+
+    def resolve_held(self, force: bool = False) -> int:
+        """Fuse the held fragments whose referenced fragments have come; with ``force``
+        (finalize) the rest too, with their own blocks only (counted). Returns how many."""
+        if self._resolving:  # called again from add_fragment below: the outer loop goes on
+            return 0
+        self._resolving = True
+        done = 0
+        try:
+            progress = True
+            while progress and self._held:
+                progress = False
+                for key in sorted(self._held):
+                    frag = self._held.pop(key, None)
+                    if frag is not None and self.add_fragment(frag):  # else held again
+                        done += 1
+                        progress = True
+        finally:
+            self._resolving = False
+        if force:
+            for key in sorted(self._held):
+                frag = self._held.pop(key)
+                log.warning("fragment %s/%d: a referenced fragment never came", *key)
+                self.fragments_refs_unresolved += 1
+                plain = frag.model_copy(
+                    update={
+                        "cached_block_keys": None,
+                        "cached_block_src_seq": None,
+                        "cached_block_src_keys": None,
+                    }
+                )
+                done += int(self.add_fragment(plain))
+        return done
+
     def _new_grid(self) -> GlobalTSDF:
         assert self._grid is not None
         v, r, t = self._grid
@@ -230,10 +318,15 @@ class CloudFusion:
                 f"fragment {frag.edge_id}/{frag.seq} has grid {grid} but the world grid is {self._grid}"
             )
         em = self.edges.get(frag.edge_id)
+        if em is not None and frag.seq in em.fragments:
+            return False
+        own = frag
+        frag = self._with_references(frag)
+        if frag is None:
+            return False  # held (see resolve_held)
         if em is None:
             em = self.edges[frag.edge_id] = EdgeMap(frag.edge_id)
-        if frag.seq in em.fragments:
-            return False
+        self._remember_carried(own)
         if self.anchor is None and self.params.anchor_edge in (None, frag.edge_id):
             self.anchor = frag.edge_id
             em.T_world_edge = np.eye(4)
@@ -266,6 +359,8 @@ class CloudFusion:
                 self._index(rec)
                 self._join_by_loop(rec)
         self.fuse_ms.append((time.perf_counter() - t0) * 1e3)
+        if self._held and not self._resolving:  # fragments that waited for this one
+            self.resolve_held()
         return True
 
     def _initial_pose(self, em: EdgeMap, rec: FragmentRecord) -> np.ndarray:
@@ -867,6 +962,11 @@ class CloudFusion:
             "anchor_edge": self.anchor,
             "world_blocks": self.world.block_count() if self.world else 0,
             "fuse_ms_mean": float(np.mean(self.fuse_ms)) if self.fuse_ms else 0.0,
+            # Edge-cache references: fragments that waited for one they reference, those still
+            # waiting, and those fused with their own blocks only (the referenced one never came).
+            "fragments_held": self.fragments_held,
+            "fragments_waiting": len(self._held),
+            "fragments_refs_unresolved": self.fragments_refs_unresolved,
             "registration_attempts": len(self.joins),
             "loop_closures": {
                 "candidates": len(self.loops),

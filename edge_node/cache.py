@@ -216,7 +216,11 @@ def expand_fragment(frag: object, lookup: Callable[[int], QuantisedBlocks | None
     """
     if getattr(frag, "cached_block_keys", None) is None:
         return frag
-    q = resolve_cached_blocks(frag, lookup)
+    return with_blocks(frag, resolve_cached_blocks(frag, lookup))
+
+
+def with_blocks(frag: object, q: QuantisedBlocks) -> object:
+    """A copy of a ``proto.Fragment`` that carries the blocks ``q`` and no references."""
     return frag.model_copy(  # type: ignore[attr-defined]
         update={
             "block_keys": q.keys,

@@ -641,6 +641,9 @@ class CloudNode(Node):
                 while self.backlog():
                     self._refill()
                     self._fuse(*self.inbox.get())
+                # A fragment still waiting for one it references: fused with what it carries.
+                if self.fusion.resolve_held(force=True):
+                    self._dirty = True
                 if self._dirty:  # the fast path's mesh first: the last fragments wait for no slow work
                     self._build_mesh()
                 self._drain_slow()

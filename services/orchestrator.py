@@ -450,6 +450,8 @@ def build_report(
             "fragments_stored",
             "fragments_rejected",
             "fragments_duplicate",
+            "fragments_held",
+            "fragments_refs_unresolved",
             "payloads_unauthenticated",
             "sealing",
             "anchor_edge",

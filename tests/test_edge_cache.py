@@ -196,11 +196,12 @@ def test_pipeline_counts_hits_for_a_camera_standing_still() -> None:
         assert last is not None
         return pipe, [*out, last]
 
-    # Default: hits counted, every block still sent (the cloud need not resolve references).
-    counted, plain = run(base)
+    # References off: hits counted, every block still sent.
+    counted, plain = run(base.model_copy(update={"cache_send_references": False}))
     assert counted.stats.cache_hits > 0 and all(f.cached_block_keys is None for f in plain)
     assert len(plain[1].block_keys) == len(plain[0].block_keys)
-    params = base.model_copy(update={"cache_send_references": True})
+    params = base  # the default: unchanged blocks travel as references
+    assert params.cache_send_references
     pipe, out = run(params)
     st = pipe.stats
     assert st.cache_hits == counted.stats.cache_hits
@@ -214,3 +215,56 @@ def test_pipeline_counts_hits_for_a_camera_standing_still() -> None:
     a, b = _sorted(fragment_blocks(full[0])), _sorted(fragment_blocks(full[1]))
     assert np.array_equal(a.keys, b.keys) and np.array_equal(a.tsdf_q, b.tsdf_q)
     assert np.array_equal(a.color_q, b.color_q)
+
+
+def test_cloud_rebuilds_references_in_any_arrival_order() -> None:
+    """The cloud fuses a fragment sent as references exactly as the same fragment sent whole,
+    also when it arrives before the fragment it references (held until that one comes), and
+    at finalize fuses what a fragment carries itself if a referenced one never comes."""
+    from cloud_node.fusion import CloudFusion, CloudParams
+
+    src = SyntheticSource(SyntheticConfig.from_preset("room", width=80, height=60, frames=1))
+    frame = src.frame(0)
+    base = EdgeParams(fragment_frames=2, orb_features=0, integrate_width_px=0, integrate_max_gap_frames=0)
+    base.tracking.track_width_px = 0
+
+    def fragments(refs: bool) -> list[Fragment]:
+        pipe = EdgePipeline("e0", src.intrinsics, base.model_copy(update={"cache_send_references": refs}))
+        out = []
+        for i in range(6):
+            out += pipe.process(dataclasses.replace(frame, index=i, timestamp_s=i / 30))
+        return [*out, pipe.finish()]
+
+    whole, delta = fragments(False), fragments(True)
+    assert delta[1].cached_block_keys is not None and len(delta[1].block_keys) < len(whole[1].block_keys)
+
+    def fused(frags: list[Fragment]) -> tuple[CloudFusion, list[tuple[np.ndarray, ...]]]:
+        """The cloud and the blocks it holds per fragment (what it fuses), in seq order."""
+        cf = CloudFusion(CloudParams(loop_closure=False))
+        for f in frags:
+            cf.add_fragment(decode(encode(f), Fragment))
+        recs = cf.edges["e0"].fragments
+        return cf, [(recs[s].blocks.keys, recs[s].blocks.tsdf, recs[s].blocks.weight) for s in sorted(recs)]
+
+    def same(x: list[tuple[np.ndarray, ...]], y: list[tuple[np.ndarray, ...]]) -> bool:
+        return len(x) == len(y) and all(
+            np.array_equal(p, q) for a, b in zip(x, y, strict=True) for p, q in zip(a, b, strict=True)
+        )
+
+    _, ref = fused(whole)
+    cf, got = fused(delta)
+    assert len(ref) == 3 and ref[1][0].shape[0] > 0 and same(got, ref)
+    assert cf.stats()["fragments_held"] == 0
+    # Out of order: the referencing fragment first is held, then fused when its source comes.
+    cf, got = fused([delta[1], delta[2], delta[0]])
+    st = cf.stats()
+    assert st["fragments_held"] >= 1 and st["fragments_waiting"] == 0 and st["fragments_fused"] == 3
+    assert same(got, ref)
+    # A source that never comes: held, then fused at finalize with its own blocks, counted.
+    cf = CloudFusion(CloudParams(loop_closure=False))
+    assert not cf.add_fragment(delta[1]) and cf.stats()["fragments_waiting"] == 1
+    assert cf.resolve_held(force=True) == 1
+    st = cf.stats()
+    assert (
+        st["fragments_waiting"] == 0 and st["fragments_refs_unresolved"] == 1 and st["fragments_fused"] == 1
+    )
