@@ -78,11 +78,12 @@ class EdgeParams(BaseModel):
     integrate_overlap: float = Field(0.9, ge=0, le=1)
     integrate_max_gap_frames: int = Field(2, ge=0)
     # Edge cache (edge_node/cache.py): blocks whose content one of the last N fragments carried
-    # are hits (0: no cache) and travel as references instead of voxels (delta updates), which
-    # CloudFusion.add_fragment rebuilds from the fragments it holds; ``cache_send_references``
-    # False still counts the hits but sends every block.
+    # are hits (0: no cache). With ``cache_send_references`` they travel as references instead
+    # of voxels (delta updates), which CloudFusion.add_fragment rebuilds from the fragments it
+    # holds. Off by default: on real data hits are about 0 (2 in 2518 blocks on 7-Scenes), and
+    # the whole suite has not yet run with it on; off, hits are counted and every block is sent.
     cache_window_fragments: int = Field(8, ge=0, le=10_000)
-    cache_send_references: bool = True
+    cache_send_references: bool = False
 
 
 @dataclass

@@ -25,7 +25,10 @@ def _rot_z(deg: float) -> np.ndarray:
 def two_laps() -> tuple[list[Fragment], np.ndarray, np.ndarray]:
     """One edge circling the room twice (160x120, 120 frames, 10-frame fragments)."""
     src = SyntheticSource(SyntheticConfig.from_preset("room", frames=120, laps=2.0, width=160, height=120))
-    pipe = EdgePipeline("edge0", src.intrinsics, EdgeParams(fragment_frames=10))
+    # Whole fragments, no edge-cache references: these tests cut the sequence into edges and
+    # renumber it, and a reference names the sending edge's own earlier fragment by number (the
+    # second lap renders the first exactly, so it would reference it).
+    pipe = EdgePipeline("edge0", src.intrinsics, EdgeParams(fragment_frames=10, cache_send_references=False))
     frags: list[Fragment] = []
     for f in src:
         frags += pipe.process(f)

@@ -196,12 +196,11 @@ def test_pipeline_counts_hits_for_a_camera_standing_still() -> None:
         assert last is not None
         return pipe, [*out, last]
 
-    # References off: hits counted, every block still sent.
-    counted, plain = run(base.model_copy(update={"cache_send_references": False}))
+    # Default (references off): hits counted, every block still sent.
+    counted, plain = run(base)
     assert counted.stats.cache_hits > 0 and all(f.cached_block_keys is None for f in plain)
     assert len(plain[1].block_keys) == len(plain[0].block_keys)
-    params = base  # the default: unchanged blocks travel as references
-    assert params.cache_send_references
+    params = base.model_copy(update={"cache_send_references": True})
     pipe, out = run(params)
     st = pipe.stats
     assert st.cache_hits == counted.stats.cache_hits
