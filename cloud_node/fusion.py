@@ -292,13 +292,7 @@ class CloudFusion:
                 frag = self._held.pop(key)
                 log.warning("fragment %s/%d: a referenced fragment never came", *key)
                 self.fragments_refs_unresolved += 1
-                plain = frag.model_copy(
-                    update={
-                        "cached_block_keys": None,
-                        "cached_block_src_seq": None,
-                        "cached_block_src_keys": None,
-                    }
-                )
+                plain = with_blocks(frag, fragment_blocks(frag))  # what it carries itself
                 done += int(self.add_fragment(plain))
         return done
 
