@@ -80,10 +80,11 @@ class EdgeParams(BaseModel):
     # Edge cache (edge_node/cache.py): blocks whose content one of the last N fragments carried
     # are hits (0: no cache). With ``cache_send_references`` they travel as references instead
     # of voxels (delta updates), which CloudFusion.add_fragment rebuilds from the fragments it
-    # holds. Off by default: on real data hits are about 0 (2 in 2518 blocks on 7-Scenes), and
-    # the whole suite has not yet run with it on; off, hits are counted and every block is sent.
+    # holds (on by default; off, hits are counted and every block is still sent). On real data
+    # hits are rare (2 in 2518 blocks on 7-Scenes); a camera that stands still sends almost
+    # nothing.
     cache_window_fragments: int = Field(8, ge=0, le=10_000)
-    cache_send_references: bool = False
+    cache_send_references: bool = True
 
 
 @dataclass

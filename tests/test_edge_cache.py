@@ -196,8 +196,9 @@ def test_pipeline_counts_hits_for_a_camera_standing_still() -> None:
         assert last is not None
         return pipe, [*out, last]
 
-    # Default (references off): hits counted, every block still sent.
-    counted, plain = run(base)
+    # References off: hits counted, every block still sent.
+    assert EdgeParams().cache_send_references  # on by default
+    counted, plain = run(base.model_copy(update={"cache_send_references": False}))
     assert counted.stats.cache_hits > 0 and all(f.cached_block_keys is None for f in plain)
     assert len(plain[1].block_keys) == len(plain[0].block_keys)
     params = base.model_copy(update={"cache_send_references": True})
