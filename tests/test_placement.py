@@ -213,8 +213,10 @@ def test_peer_placement_end_to_end_and_bench_json(tmp_path: Path) -> None:
     assert e1["peer_frames_served"] == e0["frames_to_peer"] and e1["relayed_fragments"] > 0
     assert report["cloud"]["fragments_fused"] == report["cloud"]["fragments_stored"] == e0["fragments"]
     assert report["cloud"]["fragments_duplicate"] == 0
-    # The emulated uplink is what the edge measured (from its real transfers).
-    assert 0.8 * 50e6 < e0["link_rate_bps"] < 1.3 * 50e6
+    # The emulated uplink is what the edge measured (from its real transfers): never above it
+    # (an unlimited loopback measures Gbit/s), and below it only by the put's own time on a
+    # loaded host (35.6 of 50 Mbit/s seen once in CI).
+    assert 0.5 * 50e6 < e0["link_rate_bps"] < 1.3 * 50e6
     ts = np.loadtxt(run / "trajectory.txt")[:, 0]
     assert len(ts) == 30 and len(np.unique(ts)) == 30  # every frame once, across the switch
     edges = (run / "trajectory_edges.txt").read_text().split()
