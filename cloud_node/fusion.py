@@ -34,6 +34,7 @@ from cloud_node.loop_closure import (
     verify_candidate,
 )
 from cloud_node.place_recognition import PlaceIndex, PlaceParams
+from cloud_node.ply import MeshArrays
 from cloud_node.posegraph import PoseGraph, PoseGraphParams, so3_exp, so3_log
 from cloud_node.registration import (
     RegistrationParams,
@@ -906,6 +907,13 @@ class CloudFusion:
         if self.world is None:
             return o3d.geometry.TriangleMesh()
         return self.world.extract_mesh(self.params.mesh_weight_threshold)
+
+    def mesh_arrays(self) -> MeshArrays:
+        """The world mesh as arrays (see :meth:`GlobalTSDF.extract_mesh_arrays`)."""
+        if self.world is None:
+            z = np.zeros((0, 3))
+            return MeshArrays(z, np.zeros((0, 3), np.int64), z, z)
+        return self.world.extract_mesh_arrays(self.params.mesh_weight_threshold)
 
     def edge_mesh(self, edge_id: str) -> o3d.geometry.TriangleMesh:
         """An unjoined edge's own map (in its own frame), or the world mesh once it joined."""

@@ -32,6 +32,7 @@ import numpy as np
 import open3d as o3d
 
 from cloud_node.incremental_mesh import IncrementalMesher
+from cloud_node.ply import MeshArrays
 from edge_node.blocks import BlockSet, decode_keys, empty_block_set, encode_keys
 from edge_node.fusion import (
     CPU,
@@ -228,6 +229,10 @@ class GlobalTSDF:
         if not incremental:
             return grid_mesh(self._vbg, weight_threshold)
         return self._mesher.mesh(self._vbg, weight_threshold)
+
+    def extract_mesh_arrays(self, weight_threshold: float = 1.0) -> MeshArrays:
+        """The incremental mesh of :meth:`extract_mesh` as arrays (no Open3D mesh built)."""
+        return self._mesher.mesh_arrays(self._vbg, weight_threshold)
 
     def mesh_stats(self) -> dict:
         """What the last incremental extraction did (regions cached / re-extracted, full or not)."""

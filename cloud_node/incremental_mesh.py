@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from cloud_node.ply import MeshArrays
 from edge_node.blocks import decode_keys, encode_keys
 from edge_node.fusion import CPU, make_voxel_block_grid, open3d_weight_threshold
 
@@ -86,6 +87,14 @@ class IncrementalMesher:
     # ------------------------------------------------------------------ mesh
     def mesh(self, vbg: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float) -> o3d.geometry.TriangleMesh:
         """The grid's mesh (weight ≥ ``weight_threshold``), re-extracting only dirty regions."""
+        return to_legacy(self.mesh_arrays(vbg, weight_threshold))
+
+    def mesh_arrays(self, vbg: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float) -> MeshArrays:
+        """As :meth:`mesh`, as arrays (no Open3D mesh built: e.g. for :func:`cloud_node.ply.encode_ply`)."""
+        self._update(vbg, weight_threshold)
+        return self._stitch()
+
+    def _update(self, vbg: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float) -> None:
         th = open3d_weight_threshold(weight_threshold)
         if self._threshold != th:
             self._threshold = th
@@ -97,7 +106,7 @@ class IncrementalMesher:
             self._dirty.clear()
             self._all_dirty = False
             self.last_stats = {"regions": 0, "regions_extracted": 0, "full": False, "blocks_copied": 0}
-            return o3d.geometry.TriangleMesh()
+            return
         if self._all_dirty:
             self._extract_full(vbg, th)
         elif self._dirty:
@@ -127,7 +136,6 @@ class IncrementalMesher:
             }
         self._dirty.clear()
         self._all_dirty = False
-        return self._stitch()
 
     def _extract_full(self, vbg: o3d.t.geometry.VoxelBlockGrid, th: float) -> None:
         tm = vbg.extract_triangle_mesh(th)
@@ -193,22 +201,50 @@ class IncrementalMesher:
             out[int(rcodes[s])] = _RegionMesh(V[used], inv.reshape(-1, 3), C[used], N[used])
         return out
 
-    def _stitch(self) -> o3d.geometry.TriangleMesh:
-        mesh = o3d.geometry.TriangleMesh()
+    def _stitch(self) -> MeshArrays:
         if not self._regions:
-            return mesh
+            z = np.zeros((0, 3))
+            return MeshArrays(z, np.zeros((0, 3), np.int64), z, z)
         parts = [self._regions[k] for k in sorted(self._regions)]
         offsets = np.cumsum([0] + [p.vertices.shape[0] for p in parts[:-1]])
         V = np.concatenate([p.vertices for p in parts])
         F = np.concatenate([p.triangles + o for p, o in zip(parts, offsets, strict=True)])
-        mesh.vertices = o3d.utility.Vector3dVector(V)
-        mesh.triangles = o3d.utility.Vector3iVector(F.astype(np.int32))
-        mesh.vertex_colors = o3d.utility.Vector3dVector(
-            np.clip(np.concatenate([p.colors for p in parts]), 0, 1)
-        )
-        Nrm = np.concatenate([p.normals for p in parts])
-        if np.any(Nrm):
-            mesh.vertex_normals = o3d.utility.Vector3dVector(Nrm)
-        else:
-            mesh.compute_vertex_normals()
+        C = np.clip(np.concatenate([p.colors for p in parts]), 0, 1)
+        N = np.concatenate([p.normals for p in parts])
+        if not np.any(N):  # (Open3D's extraction gives normals; a mesh without them gets some)
+            N = np.asarray(to_legacy(MeshArrays(V, F, C, N)).vertex_normals)
+        return MeshArrays(V, F, C, N)
+
+
+def to_legacy(m: MeshArrays) -> o3d.geometry.TriangleMesh:
+    """An Open3D legacy mesh of the arrays (vertex normals computed when there are none)."""
+    mesh = o3d.geometry.TriangleMesh()
+    if m.vertices.shape[0] == 0:
         return mesh
+    mesh.vertices = o3d.utility.Vector3dVector(np.asarray(m.vertices, np.float64))
+    mesh.triangles = o3d.utility.Vector3iVector(np.asarray(m.triangles).astype(np.int32))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.asarray(m.colors, np.float64))
+    if np.any(m.normals):
+        mesh.vertex_normals = o3d.utility.Vector3dVector(np.asarray(m.normals, np.float64))
+    else:
+        mesh.compute_vertex_normals()
+    return mesh
+
+
+def from_legacy(mesh: o3d.geometry.TriangleMesh) -> MeshArrays:
+    """The arrays of an Open3D legacy mesh (normals computed when it has none)."""
+    V = np.asarray(mesh.vertices, np.float64).reshape(-1, 3)
+    F = np.asarray(mesh.triangles, np.int64).reshape(-1, 3)
+    C = (
+        np.asarray(mesh.vertex_colors, np.float64).reshape(-1, 3)
+        if mesh.has_vertex_colors()
+        else np.zeros_like(V)
+    )
+    if V.shape[0] and not mesh.has_vertex_normals():
+        mesh.compute_vertex_normals()
+    N = (
+        np.asarray(mesh.vertex_normals, np.float64).reshape(-1, 3)
+        if mesh.has_vertex_normals()
+        else np.zeros_like(V)
+    )
+    return MeshArrays(V, F, C, N)

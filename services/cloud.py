@@ -30,10 +30,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import open3d as o3d
 import zenoh
 
 from cloud_node.fusion import CloudFusion, RegisterJob, VerifyJob
+from cloud_node.incremental_mesh import from_legacy, to_legacy
+from cloud_node.ply import encode_ply
 from cloud_node.store import FragmentStore
 from edge_node.sources.tum import write_tum_trajectory
 from proto import (
@@ -472,19 +473,21 @@ class CloudNode(Node):
 
     def _build_mesh(self) -> None:
         t0 = time.perf_counter()
-        mesh = self.fusion.mesh()
+        arrays = self.fusion.mesh_arrays()
         rf = self.settings.cloud.refine
-        if rf.enabled and len(mesh.triangles) and self.fusion.world is not None:
+        if rf.enabled and len(arrays.triangles) and self.fusion.world is not None:
             from cloud_node.refine import refine_mesh
 
             points = self.fusion.world.extract_point_cloud(self.settings.cloud.params.mesh_weight_threshold)
-            res = refine_mesh(mesh, points, rf.lam, rf.d_min_m, rf.iterations, rf.method)
-            mesh = res.mesh
+            res = refine_mesh(to_legacy(arrays), points, rf.lam, rf.d_min_m, rf.iterations, rf.method)
             self.refine_history = res.history
+            arrays = from_legacy(res.mesh)
+        # PLY bytes packed from the arrays (cloud_node.ply: a quarter of the time of writing an
+        # Open3D mesh to a file and reading it back), written whole, then renamed into place.
+        ply = encode_ply(arrays)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         tmp = self.out_dir / ".mesh.tmp.ply"
-        o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False)
-        ply = tmp.read_bytes()
+        tmp.write_bytes(ply)
         os.replace(tmp, self.out_dir / "mesh.ply")
         ts, poses, ids = self.fusion.trajectory()
         write_tum_trajectory(self.out_dir / "trajectory.txt", ts, poses)
@@ -502,9 +505,9 @@ class CloudNode(Node):
             t = self._t_recv.pop(key, None)
             if t is not None:
                 self.fragment_to_world_mesh_ms.append((now - t) * 1e3)
-        nv, nt = len(mesh.vertices), len(mesh.triangles)
-        bmin = mesh.get_min_bound() if nv else np.zeros(3)
-        bmax = mesh.get_max_bound() if nv else np.zeros(3)
+        nv, nt = len(arrays.vertices), len(arrays.triangles)
+        bmin = arrays.vertices.min(axis=0) if nv else np.zeros(3)
+        bmax = arrays.vertices.max(axis=0) if nv else np.zeros(3)
         with self._lock:
             self.mesh_seq += 1
             self.mesh_ply = ply

@@ -162,3 +162,35 @@ def test_incremental_mesh_equals_full_extraction() -> None:
     assert _same_triangles(g.extract_mesh(5.0), g.extract_mesh(5.0, incremental=False))
     g.clear()
     assert len(g.extract_mesh().triangles) == 0
+
+
+def test_ply_bytes_read_back_as_the_mesh(tmp_path) -> None:
+    """The cloud's PLY (packed from arrays) reads back in Open3D as the incremental mesh: same
+    triangles, positions and normals to float32, colours to 8 bits; bad arrays are refused."""
+    import open3d as o3d
+
+    from cloud_node.incremental_mesh import from_legacy
+    from cloud_node.ply import MeshArrays, PlyError, encode_ply
+
+    g = GlobalTSDF(VOXEL_M, R, TRUNC_M, block_count=20000)
+    g.fuse(_sphere_blocks(np.array([0.0, 0.0, 1.0]), 0.2), _pose([0.0, 0.1, 0.1], [0.02, 0.0, 0.0]))
+    arrays = g.extract_mesh_arrays()
+    assert len(arrays.triangles) > 100
+    path = tmp_path / "m.ply"
+    path.write_bytes(encode_ply(arrays))
+    back = o3d.io.read_triangle_mesh(str(path))
+    assert np.array_equal(np.asarray(back.triangles), arrays.triangles)
+    np.testing.assert_allclose(np.asarray(back.vertices), arrays.vertices, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(back.vertex_normals), arrays.normals, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(back.vertex_colors), arrays.colors, atol=0.5 / 255 + 1e-9)
+    # The arrays are the same mesh as the Open3D one the mesher builds.
+    legacy = from_legacy(g.extract_mesh())
+    assert np.array_equal(legacy.triangles, arrays.triangles)
+    np.testing.assert_allclose(legacy.vertices, arrays.vertices)
+    # An empty mesh is a valid (empty) PLY.
+    z = np.zeros((0, 3))
+    assert b"element face 0" in encode_ply(MeshArrays(z, np.zeros((0, 3), np.int64), z, z))
+    with pytest.raises(PlyError, match="indices"):
+        encode_ply(arrays._replace(triangles=arrays.triangles + len(arrays.vertices)))
+    with pytest.raises(PlyError, match="colors"):
+        encode_ply(arrays._replace(colors=arrays.colors[:-1]))
