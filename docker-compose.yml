@@ -83,6 +83,8 @@ services:
   cloud:
     <<: *edgerecon
     command: ["cloud"]
+    # cloud.fast_path_nice: the fast path and the offload worker may raise their priority.
+    cap_add: [SYS_NICE]
     environment:
       <<: *common-env
       EDGERECON_ZENOH__CONNECT: '["tcp/router-cloud:7447"]'

@@ -267,7 +267,11 @@ class CloudNode(Node):
 
         Apart from the main thread, so that the map's registration, pose-graph optimisation and
         meshing never stall an edge's frames (and a session's close waits only for its frames).
+        It runs at ``cloud.fast_path_nice`` like the fast path, where permitted: an offloading
+        edge waits on it (its session's close, its frames' back-pressure).
         """
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.settings.cloud.fast_path_nice)
         while not self.stop.is_set():
             try:
                 msg = self.frames_inbox.get(timeout=0.2)

@@ -148,7 +148,8 @@ class CloudSection(BaseModel):
         -10,
         ge=-20,
         le=19,
-        description="nice of the cloud's fast path (store, fuse, mesh, publish) where the process "
+        description="nice of the cloud's fast path (store, fuse, mesh, publish) and of its worker "
+        "for offloaded frames where the process "
         "may raise its priority (root or CAP_SYS_NICE; else ignored): on a host shared with edges "
         "the cloud's fragments go first, as on its own machine; 0 leaves it at the default",
     )
