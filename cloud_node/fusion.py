@@ -358,6 +358,18 @@ class CloudFusion:
             self.resolve_held()
         return True
 
+    def mark_end(self, edge_id: str, final_seq: int, frames_total: int | None) -> bool:
+        """An edge's stream ends at ``final_seq`` though the fragment stored under that seq did
+        not say so: a restarted edge re-sent its stream (same seqs, the first stored copy kept)
+        and its last fragment, final, came as a duplicate. False when the edge's end is already
+        known (the first one stands) or the edge is unknown here."""
+        em = self.edges.get(edge_id)
+        if em is None or em.final_seq is not None:
+            return False
+        em.final_seq = int(final_seq)
+        em.frames_total = frames_total
+        return True
+
     def _initial_pose(self, em: EdgeMap, rec: FragmentRecord) -> np.ndarray:
         """World pose of a new fragment: chained from its predecessor's (optimised) pose."""
         prev = em.fragments.get(rec.seq - 1)

@@ -28,6 +28,12 @@ class FragmentStore:
             " edge_id TEXT NOT NULL, seq INTEGER NOT NULL, received_unix_s REAL NOT NULL,"
             " payload BLOB NOT NULL, PRIMARY KEY (edge_id, seq))"
         )
+        # A stream's end, when the fragment that carried it was already stored without it (an
+        # edge restarted and re-sent its stream: same seqs, the replay's last one final).
+        self._db.execute(
+            "CREATE TABLE IF NOT EXISTS stream_ends ("
+            " edge_id TEXT PRIMARY KEY, final_seq INTEGER NOT NULL, frames_total INTEGER)"
+        )
 
     def put(self, edge_id: str, seq: int, payload: bytes) -> bool:
         """Store a fragment durably; False when ``(edge_id, seq)`` was already stored."""
@@ -65,6 +71,22 @@ class FragmentStore:
             ).fetchall()
         for edge_id, seq, payload in rows:
             yield str(edge_id), int(seq), bytes(payload)
+
+    def put_end(self, edge_id: str, final_seq: int, frames_total: int | None) -> bool:
+        """Record where ``edge_id``'s stream ends, durably; False when an end is already recorded."""
+        with self._lock:
+            cur = self._db.execute(
+                "INSERT OR IGNORE INTO stream_ends (edge_id, final_seq, frames_total) VALUES (?,?,?)",
+                (edge_id, int(final_seq), None if frames_total is None else int(frames_total)),
+            )
+            return cur.rowcount == 1
+
+    def iter_ends(self) -> Iterator[tuple[str, int, int | None]]:
+        """Every recorded stream end (see :meth:`put_end`)."""
+        with self._lock:
+            rows = self._db.execute("SELECT edge_id, final_seq, frames_total FROM stream_ends").fetchall()
+        for edge_id, final_seq, frames_total in rows:
+            yield str(edge_id), int(final_seq), None if frames_total is None else int(frames_total)
 
     def close(self) -> None:
         with self._lock:

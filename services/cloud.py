@@ -93,6 +93,7 @@ class CloudNode(Node):
         self._pending_since: list[float] = []  # receive times of fragments not yet in a mesh
         self.fragment_to_mesh_ms: list[float] = []
         self._finalize: list[zenoh.Query] = []
+        self._ends: list[tuple[str, int, int | None]] = []  # replayed stream ends (see _ingest_fragment)
         self.device = load_profile(cs.profile)
         # Frames offloaded by edges: tracked and fused here with the edge's own pipeline code.
         self.frames_inbox: queue.Queue[FramePacket | OffloadEnd] = queue.Queue(maxsize=256)
@@ -189,6 +190,10 @@ class CloudNode(Node):
             self._enqueue(frag, t_recv)
         else:
             self.duplicates += 1
+            if frag.final and self.store.put_end(edge_id, seq, frag.frames_total):
+                # A restarted edge's replayed end, on a seq stored before without it.
+                with self._lock:
+                    self._ends.append((edge_id, seq, frag.frames_total))
 
     def _enqueue(self, frag: Fragment, t_recv: float) -> None:
         """A stored fragment for the main thread: in memory if the inbox has room (and nothing
@@ -328,10 +333,21 @@ class CloudNode(Node):
                 self.reloaded += 1
             except (ProtoError, ValueError) as e:
                 self.log.error("stored fragment %s/%d unreadable: %s", edge_id, seq, e)
+        for edge_id, final_seq, frames_total in self.store.iter_ends():
+            self.fusion.mark_end(edge_id, final_seq, frames_total)
         if self.reloaded:
             # Their loop candidates are queued: the slow path verifies them behind new fragments.
             self.log.info("reloaded %d fragments from %s", self.reloaded, self.store.path)
             self._dirty = True
+
+    def _apply_ends(self) -> None:
+        """Main thread: the stream ends that came on duplicate final fragments (a restarted edge
+        re-sent its stream; see ``FragmentStore.put_end``)."""
+        with self._lock:
+            ends, self._ends = self._ends, []
+        for edge_id, final_seq, frames_total in ends:
+            if self.fusion.mark_end(edge_id, final_seq, frames_total):
+                self.log.info("%s's stream ends at fragment %d (a replayed end)", edge_id, final_seq)
 
     def _optimise(self, final: bool = False) -> None:
         """Optimise the pose graph if a loop closed; re-fuse what moved within the refuse budget,
@@ -592,6 +608,7 @@ class CloudNode(Node):
         while not self.stop.is_set():
             self._refill()
             fused = False
+            self._apply_ends()
             # Fast path: fuse what waits. The inbox wait is short while slow work is pending,
             # so results are applied and the worker fed promptly.
             busy = self._slow_in_flight or self.fusion.verify_backlog or self.fusion.join_backlog

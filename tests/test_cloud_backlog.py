@@ -45,3 +45,51 @@ def test_a_full_inbox_spills_to_the_store_and_drains_in_order(tmp_path: Path) ->
     assert got == list(range(n + 1))
     assert node.stats()["backlog"] == 0 and node.stats()["backlog_peak"] == 11
     node.store.close()
+
+
+def test_a_replayed_stream_end_on_a_stored_seq_completes_the_stream(tmp_path: Path) -> None:
+    """A restarted edge re-sends its stream under the same seqs; when its last fragment, final,
+    lands on a seq the cloud stored before without the end, the cloud acks it as a duplicate
+    (the first copy stays) but records where the stream ends, durably: the stream is complete,
+    and still is after a restart."""
+    import zenoh
+
+    class Session:
+        def __init__(self) -> None:
+            self.acks: list[bytes] = []
+
+        def put(self, key: str, payload: bytes, **_: object) -> None:
+            self.acks.append(payload)
+
+    class Sample:
+        def __init__(self, data: bytes) -> None:
+            self.payload = zenoh.ZBytes(data)
+
+    node = _node(tmp_path)
+    node.session = Session()  # type: ignore[assignment]
+    frags = [make_fragment(seq=s, final=False, frames_total=None) for s in range(3)]
+    edge = frags[0].edge_id
+    for f in frags:
+        node._ingest_fragment(Sample(encode(f)), f"k/{f.seq}", edge, f.seq, 0.0)  # type: ignore[arg-type]
+    while not node.inbox.empty():
+        node.fusion.add_fragment(node.inbox.get_nowait()[0])
+    assert not node.fusion.edges[edge].complete()
+    # The replay: the same seqs, its last one final (other content, same key).
+    end = make_fragment(seq=2, final=True, frames_total=30)
+    node._ingest_fragment(Sample(encode(end)), "k/2", edge, 2, 0.0)  # type: ignore[arg-type]
+    assert node.duplicates == 1 and node.inbox.empty()
+    node._apply_ends()
+    em = node.fusion.edges[edge]
+    assert em.complete() and (em.final_seq, em.frames_total) == (2, 30)
+    # A second replayed end does not move the first.
+    node._ingest_fragment(
+        Sample(encode(make_fragment(seq=1, final=True, frames_total=20))), "k/1", edge, 1, 0.0
+    )  # type: ignore[arg-type]
+    node._apply_ends()
+    assert (em.final_seq, em.frames_total) == (2, 30)
+    node.store.close()
+    again = _node(tmp_path)  # restart: the end is in the store
+    again._reload()
+    assert again.fusion.edges[edge].complete() and again.fusion.edges[edge].frames_total == 30
+    assert again.reloaded == 3
+    again.store.close()
