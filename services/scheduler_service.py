@@ -99,8 +99,11 @@ class SchedulerNode(Node):
         try:
             with self._lock:
                 if tel.role == "edge":
-                    # A new edge waits for its first decision (services.edge): decide at once.
-                    if tel.node_id not in self.policy.edges and tel.frames_left != 0:
+                    # A new edge waits for its first decision (services.edge), and an edge whose
+                    # link stepped (LINK_STEP_RATIO there, step_ratio here) needs a new one:
+                    # decide at once.
+                    held = self.policy.edges.get(tel.node_id)
+                    if tel.frames_left != 0 and (held is None or self._link_stepped(held, tel)):
                         self._decide_now.set()
                     if tel.frames_left == 0:
                         # Nothing left to place (an idle peer, a finished camera): a target only.
@@ -113,6 +116,14 @@ class SchedulerNode(Node):
                     self.policy.update_target(self._cloud_obs(tel, prof))
         except ValueError as e:
             self.log.warning("telemetry from %s not usable: %s", tel.node_id, e)
+
+    def _link_stepped(self, held: EdgeObservation, tel: Telemetry) -> bool:
+        """The edge's measured uplink or local-network rate moved by the policy's step ratio."""
+        r = self.policy.step_ratio
+        for old, new in ((held.link_rate_bps, tel.link_rate_bps), (held.lan_rate_bps, tel.lan_rate_bps)):
+            if old and new and (new <= old / r or new >= old * r):
+                return True
+        return False
 
     @staticmethod
     def _edge_obs(tel: Telemetry, prof: DeviceProfile) -> EdgeObservation:

@@ -957,7 +957,8 @@ def test_scheduler_service_forgets_a_node_whose_liveliness_goes() -> None:
 
 def test_scheduler_service_decides_at_once_for_a_new_edge() -> None:
     """A new edge waits for its first decision (services.edge): its first telemetry makes one
-    due now; later telemetry, and that of a camera with nothing left, does not."""
+    due now, as does a step in an edge's link rate; other telemetry, and that of a camera with
+    nothing left, does not."""
     import zenoh
 
     from proto import Telemetry, encode
@@ -994,6 +995,11 @@ def test_scheduler_service_decides_at_once_for_a_new_edge() -> None:
     assert not node._decide_now.is_set()
     node._on_telemetry(Sample(tel("idle", 0)))  # a peer with no camera: nothing to place
     assert not node._decide_now.is_set() and "idle" not in node.policy.edges
+    # A link that stepped (the policy's step_ratio, 3x) needs a decision now; noise does not.
+    node._on_telemetry(Sample(tel("e1", 48).model_copy(update={"link_rate_bps": 6e6, "unix_s": 101.0})))
+    assert not node._decide_now.is_set()
+    node._on_telemetry(Sample(tel("e1", 47).model_copy(update={"link_rate_bps": 1e6, "unix_s": 102.0})))
+    assert node._decide_now.is_set()
 
 
 def test_eight_overloaded_edges_sharing_a_small_cloud_and_peers_do_not_flap() -> None:
