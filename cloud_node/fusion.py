@@ -359,14 +359,21 @@ class CloudFusion:
         return True
 
     def mark_end(self, edge_id: str, final_seq: int, frames_total: int | None) -> bool:
-        """An edge's stream ends at ``final_seq`` though the fragment stored under that seq did
-        not say so: a restarted edge re-sent its stream (same seqs, the first stored copy kept)
-        and its last fragment, final, came as a duplicate. False when the edge's end is already
-        known (the first one stands) or the edge is unknown here."""
+        """An edge's stream ended though the fragment stored under its final seq did not say so:
+        a restarted edge re-sent its stream (same seqs, the first stored copy kept) and its
+        last fragment, final, came as a duplicate. The stored stream may run further than the
+        replay did (the stopped run's peer fused all the frames it had been sent, in more
+        fragments than the replay made): it ends at the later of ``final_seq`` and the last
+        fragment stored in an unbroken run from 0, so that nothing stored is left past its end.
+        False when the edge's end is already known (the first one stands) or the edge is
+        unknown here."""
         em = self.edges.get(edge_id)
         if em is None or em.final_seq is not None:
             return False
-        em.final_seq = int(final_seq)
+        last = -1
+        while last + 1 in em.fragments:
+            last += 1
+        em.final_seq = max(int(final_seq), last)
         em.frames_total = frames_total
         return True
 

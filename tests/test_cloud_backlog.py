@@ -93,3 +93,19 @@ def test_a_replayed_stream_end_on_a_stored_seq_completes_the_stream(tmp_path: Pa
     assert again.fusion.edges[edge].complete() and again.fusion.edges[edge].frames_total == 30
     assert again.reloaded == 3
     again.store.close()
+
+
+def test_a_replayed_end_before_the_stored_stream_ends_keeps_what_is_stored(tmp_path: Path) -> None:
+    """The stopped run's peer fused more fragments than the replay made: the stream ends at the
+    last fragment stored in a row, not at the replay's final seq (nothing stored past the end)."""
+    from cloud_node.fusion import CloudFusion
+
+    cf = CloudFusion()
+    for s in range(5):
+        cf.add_fragment(make_fragment(seq=s, final=False, frames_total=None))
+    edge = make_fragment().edge_id
+    assert cf.mark_end(edge, 2, 30)
+    em = cf.edges[edge]
+    assert em.final_seq == 4 and em.complete() and len(em.fragments) == em.final_seq + 1
+    assert not cf.mark_end(edge, 3, 40) and em.final_seq == 4  # the first end stands
+    assert not cf.mark_end("unknown", 1, 10)
