@@ -78,11 +78,6 @@ PROBE_BYTES = 32 * 1024
 # How long a stopped live edge waits for its last fragments' acks before it exits (within a
 # container runtime's stop grace period, 10 s by default).
 LIVE_STOP_DRAIN_S = 5.0
-# After its first measurement (frame 1 tracked) an edge waits this long for the scheduler's
-# first decision before frame 2, so that an edge told to offload does not fuse more frames
-# itself first (on a weak device each costs several offloaded ones). Telemetry goes out at once
-# and the scheduler decides on a new edge's first telemetry, so the wait is a round trip.
-FIRST_DECISION_WAIT_S = 0.2
 # Two transfers in a row measured this many times below (or above) the running median are a
 # step, not noise (the scheduler's ``step_ratio``): they replace the median at once and telemetry
 # goes out before the next frame, so that the scheduler re-decides two transfers after a link
@@ -308,7 +303,6 @@ class EdgeNode(Node):
         self.decision_seq = -1
         self.decisions_received = 0
         self.last_decision_unix_s: float | None = None
-        self._first_decision = threading.Event()
         self._link_step = threading.Event()  # a measured rate stepped: report before the next frame
         self.fallbacks = 0
         # None: not known ahead (a live stream).
@@ -504,7 +498,6 @@ class EdgeNode(Node):
         self.decision_seq = d.seq
         self.decisions_received += 1
         self.last_decision_unix_s = time.time()
-        self._first_decision.set()
         if d.placement != self.placement:
             self.log.info("scheduler decision: %s (%s)", d.placement, d.reason)
         self.placement = d.placement
@@ -848,8 +841,7 @@ class EdgeNode(Node):
 
     def _telemetry(self) -> None:
         self._check_scheduler()
-        # The first frame (no tracking, lazy initialisation) is not a measure of the others.
-        recent = (self.local_ms[1:] if len(self.local_ms) > 1 else self.local_ms)[-30:]
+        recent = self.local_ms[-30:]
         served = self.peer_workers.frame_ms[-30:]
         exec_ms: dict[str, float] = {}
         if recent:
@@ -935,10 +927,8 @@ class EdgeNode(Node):
             self.raw_rgbd_bytes += frame.color.nbytes + frame.depth_m.size * 2  # 16-bit depth
             if self.frames_done % 30 == 0:
                 self._measure_offload_size(frame)
-            if self.frames_done in (2, 10):
+            if self.frames_done in (3, 10):
                 self._telemetry()  # a first measurement for the scheduler, before the periodic one
-                if self.frames_done == 2 and self.settings.edge.follow_scheduler:
-                    self._first_decision.wait(FIRST_DECISION_WAIT_S)
             if self._link_step.is_set():  # a link changed: the scheduler hears of it now
                 self._link_step.clear()
                 self._telemetry()

@@ -66,7 +66,7 @@ class SchedulerNode(Node):
         self.limits = settings.limits()
         self._profiles: dict[str, DeviceProfile] = {}
         self._lock = threading.Lock()
-        self._decide_now = threading.Event()  # a node lost or a new edge: decide before the interval
+        self._decide_now = threading.Event()  # a node lost or a link step: decide before the interval
         self._seq = 0
         self._last_sent: dict[str, tuple[str, float]] = {}
         self.telemetry_received = 0
@@ -99,11 +99,10 @@ class SchedulerNode(Node):
         try:
             with self._lock:
                 if tel.role == "edge":
-                    # A new edge waits for its first decision (services.edge), and an edge whose
-                    # link stepped (LINK_STEP_RATIO there, step_ratio here) needs a new one:
-                    # decide at once.
+                    # An edge whose link stepped (LINK_STEP_RATIO there, step_ratio here) needs
+                    # a new decision: at once.
                     held = self.policy.edges.get(tel.node_id)
-                    if tel.frames_left != 0 and (held is None or self._link_stepped(held, tel)):
+                    if tel.frames_left != 0 and held is not None and self._link_stepped(held, tel):
                         self._decide_now.set()
                     if tel.frames_left == 0:
                         # Nothing left to place (an idle peer, a finished camera): a target only.
@@ -235,8 +234,8 @@ class SchedulerNode(Node):
         )
 
     def _decide_loop(self) -> None:
-        """Decide every ``decide_interval_s``, or at once when a node was lost or a new edge
-        reported."""
+        """Decide every ``decide_interval_s``, or at once when a node was lost or an edge's link
+        stepped."""
         interval = self.settings.scheduler.decide_interval_s
         while not self.stop.is_set():
             self._decide_now.wait(interval)

@@ -955,10 +955,9 @@ def test_scheduler_service_forgets_a_node_whose_liveliness_goes() -> None:
     assert node.policy.decide(100.0)["e1"].placement == LOCAL
 
 
-def test_scheduler_service_decides_at_once_for_a_new_edge() -> None:
-    """A new edge waits for its first decision (services.edge): its first telemetry makes one
-    due now, as does a step in an edge's link rate; other telemetry, and that of a camera with
-    nothing left, does not."""
+def test_scheduler_service_decides_at_once_on_a_link_step() -> None:
+    """A step in an edge's measured link rate makes a decision due now; other telemetry (a new
+    edge's first, a small change, a camera with nothing left) waits for the periodic round."""
     import zenoh
 
     from proto import Telemetry, encode
@@ -989,9 +988,8 @@ def test_scheduler_service_decides_at_once_for_a_new_edge() -> None:
 
     node = SchedulerNode(Settings())
     node._on_telemetry(Sample(tel("e1", 50)))
-    assert "e1" in node.policy.edges and node._decide_now.is_set()
-    node._decide_now.clear()
-    node._on_telemetry(Sample(tel("e1", 49)))  # known: the periodic round decides
+    assert "e1" in node.policy.edges and not node._decide_now.is_set()
+    node._on_telemetry(Sample(tel("e1", 49)))
     assert not node._decide_now.is_set()
     node._on_telemetry(Sample(tel("idle", 0)))  # a peer with no camera: nothing to place
     assert not node._decide_now.is_set() and "idle" not in node.policy.edges
