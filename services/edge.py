@@ -41,7 +41,6 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
@@ -78,12 +77,6 @@ PROBE_BYTES = 32 * 1024
 # How long a stopped live edge waits for its last fragments' acks before it exits (within a
 # container runtime's stop grace period, 10 s by default).
 LIVE_STOP_DRAIN_S = 5.0
-# Two transfers in a row measured this many times below (or above) the running median are a
-# step, not noise (the scheduler's ``step_ratio``): they replace the median at once and telemetry
-# goes out before the next frame, so that the scheduler re-decides two transfers after a link
-# changes rather than once the median of the last five has moved. One such transfer alone is
-# held back (a put delayed on a loaded host reads as a slow link).
-LINK_STEP_RATIO = 3.0
 # How often an offload session's end is re-sent while the target has not answered.
 END_RESEND_S = 3.0
 
@@ -215,32 +208,6 @@ class CpuThrottle:
         return stall
 
 
-@dataclass
-class LinkRateEstimate:
-    """A link's measured rate: the median of the last five transfers, or a confirmed step."""
-
-    samples: list[float] = field(default_factory=list)
-    candidate: float | None = None  # an outlier waiting for a second one to confirm a step
-    rate_bps: float | None = None
-
-    def add(self, rate: float, step_ratio: float = LINK_STEP_RATIO) -> bool:
-        """Take one transfer's rate; True when it confirmed a step (the estimate jumped)."""
-        if self.samples:
-            median = float(np.median(self.samples))
-            if rate <= median / step_ratio or rate >= median * step_ratio:
-                cand = self.candidate
-                if cand is not None and (cand < median) == (rate < median):
-                    self.samples, self.candidate = [cand, rate], None
-                    self.rate_bps = float(np.median(self.samples))
-                    return True
-                self.candidate = rate  # an outlier alone is left out of the estimate
-                return False
-        self.candidate = None
-        self.samples = [*self.samples[-4:], rate]
-        self.rate_bps = float(np.median(self.samples))
-        return False
-
-
 def parse_peer(placement: str) -> str | None:
     """The peer id of a ``peer:<id>`` placement, else ``None``."""
     return placement[len("peer:") :] if placement.startswith("peer:") else None
@@ -288,7 +255,7 @@ class EdgeNode(Node):
         self.resends = 0
         self.ack_rtt_ms: list[float] = []
         self.link_rate_bps: float | None = None
-        self._link_est = LinkRateEstimate()
+        self._rate_samples: list[float] = []
         rate = es.link_rate_limit_bps or (es.link_rate_schedule[0][1] if es.link_rate_schedule else None)
         self.shaper = (
             LinkShaper(rate, es.link_rate_schedule, es.link_burst_bytes) if rate is not None else None
@@ -297,13 +264,12 @@ class EdgeNode(Node):
             LinkShaper(es.lan_rate_limit_bps, (), es.link_burst_bytes) if es.lan_rate_limit_bps else None
         )
         self.lan_rate_bps: float | None = None
-        self._lan_est = LinkRateEstimate()
+        self._lan_samples: list[float] = []
         self.throttle = CpuThrottle(es.cpu_share)
         self.placement = "local"
         self.decision_seq = -1
         self.decisions_received = 0
         self.last_decision_unix_s: float | None = None
-        self._link_step = threading.Event()  # a measured rate stepped: report before the next frame
         self.fallbacks = 0
         # None: not known ahead (a live stream).
         self.frames_total: int | None = 0 if es.serve_only else (None if self.live else len(self.source))
@@ -393,13 +359,12 @@ class EdgeNode(Node):
             # a measured rate from a real transfer, the median of the last few.
             rate = 8 * len(payload) / dt
             with self._lock:
-                est = self._lan_est if lan else self._link_est
-                if est.add(rate):
-                    self._link_step.set()
                 if lan:
-                    self.lan_rate_bps = est.rate_bps
+                    self._lan_samples = [*self._lan_samples[-4:], rate]
+                    self.lan_rate_bps = float(np.median(self._lan_samples))
                 else:
-                    self.link_rate_bps = est.rate_bps
+                    self._rate_samples = [*self._rate_samples[-4:], rate]
+                    self.link_rate_bps = float(np.median(self._rate_samples))
         return dt
 
     def _probe_links(self) -> None:
@@ -929,9 +894,6 @@ class EdgeNode(Node):
                 self._measure_offload_size(frame)
             if self.frames_done in (3, 10):
                 self._telemetry()  # a first measurement for the scheduler, before the periodic one
-            if self._link_step.is_set():  # a link changed: the scheduler hears of it now
-                self._link_step.clear()
-                self._telemetry()
             if self.mode != "local" and self._target_lost.is_set():
                 t0 = time.time()
                 self._fall_back(f"{self.mode} lost its liveliness")

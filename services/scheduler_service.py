@@ -66,7 +66,7 @@ class SchedulerNode(Node):
         self.limits = settings.limits()
         self._profiles: dict[str, DeviceProfile] = {}
         self._lock = threading.Lock()
-        self._decide_now = threading.Event()  # a node lost or a link step: decide before the interval
+        self._decide_now = threading.Event()  # a node was lost: decide before the interval is up
         self._seq = 0
         self._last_sent: dict[str, tuple[str, float]] = {}
         self.telemetry_received = 0
@@ -99,11 +99,6 @@ class SchedulerNode(Node):
         try:
             with self._lock:
                 if tel.role == "edge":
-                    # An edge whose link stepped (LINK_STEP_RATIO there, step_ratio here) needs
-                    # a new decision: at once.
-                    held = self.policy.edges.get(tel.node_id)
-                    if tel.frames_left != 0 and held is not None and self._link_stepped(held, tel):
-                        self._decide_now.set()
                     if tel.frames_left == 0:
                         # Nothing left to place (an idle peer, a finished camera): a target only.
                         self.policy.remove_edge(tel.node_id)
@@ -115,14 +110,6 @@ class SchedulerNode(Node):
                     self.policy.update_target(self._cloud_obs(tel, prof))
         except ValueError as e:
             self.log.warning("telemetry from %s not usable: %s", tel.node_id, e)
-
-    def _link_stepped(self, held: EdgeObservation, tel: Telemetry) -> bool:
-        """The edge's measured uplink or local-network rate moved by the policy's step ratio."""
-        r = self.policy.step_ratio
-        for old, new in ((held.link_rate_bps, tel.link_rate_bps), (held.lan_rate_bps, tel.lan_rate_bps)):
-            if old and new and (new <= old / r or new >= old * r):
-                return True
-        return False
 
     @staticmethod
     def _edge_obs(tel: Telemetry, prof: DeviceProfile) -> EdgeObservation:
@@ -234,8 +221,7 @@ class SchedulerNode(Node):
         )
 
     def _decide_loop(self) -> None:
-        """Decide every ``decide_interval_s``, or at once when a node was lost or an edge's link
-        stepped."""
+        """Decide every ``decide_interval_s``, or at once when a node was lost."""
         interval = self.settings.scheduler.decide_interval_s
         while not self.stop.is_set():
             self._decide_now.wait(interval)

@@ -27,7 +27,7 @@ from proto import Keys
 from proto.errors import BadKey
 from proto.keys import edge_id_from_key, parse_fragment_key, parse_relay_fragment_key
 from services.config import Settings
-from services.edge import CpuThrottle, LinkError, LinkRateEstimate, LinkShaper, TokenBucket
+from services.edge import CpuThrottle, LinkError, LinkShaper, TokenBucket
 from services.orchestrator import edge_parts, edge_settings
 from services.security import access_control
 
@@ -41,28 +41,6 @@ class FakeClock:
 
     def sleep(self, dt: float) -> None:
         self.t += dt
-
-
-def test_link_rate_estimate_takes_a_confirmed_step_at_once() -> None:
-    """The median of the last five transfers; one outlier is held back (a put delayed on a
-    loaded host), two in a row in the same direction are a step and replace the estimate."""
-    est = LinkRateEstimate()
-    for r in (100e6, 90e6, 110e6, 95e6, 105e6, 98e6):
-        assert not est.add(r)
-    assert est.rate_bps == 98e6 and len(est.samples) == 5
-    assert not est.add(5e6)  # one slow transfer: not taken
-    assert est.rate_bps == 98e6 and est.candidate == 5e6
-    assert not est.add(97e6)  # back to normal: the outlier is forgotten
-    assert est.candidate is None and est.rate_bps == pytest.approx(98e6)
-    assert not est.add(2e6) and not est.add(300e6)  # outliers in opposite directions: no step
-    assert not est.add(2.1e6) and est.rate_bps == pytest.approx(98e6)
-    assert est.add(1.9e6)  # the second slow transfer in a row: the link did drop
-    assert est.rate_bps == pytest.approx(2e6) and est.samples == [2.1e6, 1.9e6]
-    for r in (2.05e6, 1.95e6, 2e6):  # the median again, from the new level
-        assert not est.add(r)
-    assert est.rate_bps == pytest.approx(2e6)
-    assert not est.add(100e6) and est.add(95e6)  # and back up
-    assert est.rate_bps == pytest.approx(97.5e6)
 
 
 def test_token_bucket_paces_back_to_back_payloads_at_the_rate() -> None:

@@ -955,51 +955,6 @@ def test_scheduler_service_forgets_a_node_whose_liveliness_goes() -> None:
     assert node.policy.decide(100.0)["e1"].placement == LOCAL
 
 
-def test_scheduler_service_decides_at_once_on_a_link_step() -> None:
-    """A step in an edge's measured link rate makes a decision due now; other telemetry (a new
-    edge's first, a small change, a camera with nothing left) waits for the periodic round."""
-    import zenoh
-
-    from proto import Telemetry, encode
-    from services.config import Settings
-    from services.scheduler_service import SchedulerNode
-
-    class Sample:
-        def __init__(self, tel: Telemetry) -> None:
-            self.key_expr = "t"
-            self.payload = zenoh.ZBytes(encode(tel))
-
-    def tel(node: str, frames_left: int) -> Telemetry:
-        return Telemetry(
-            node_id=node,
-            role="edge",
-            profile="jetson-orin-nano",
-            unix_s=100.0,
-            cpu_load=0.5,
-            queue_depth=0,
-            frames_behind=0,
-            exec_ms={"frame": 40.0},
-            link_rate_bps=10e6,
-            bytes_sent=0,
-            frames_done=2,
-            fps_target=10.0,
-            frames_left=frames_left,
-        )
-
-    node = SchedulerNode(Settings())
-    node._on_telemetry(Sample(tel("e1", 50)))
-    assert "e1" in node.policy.edges and not node._decide_now.is_set()
-    node._on_telemetry(Sample(tel("e1", 49)))
-    assert not node._decide_now.is_set()
-    node._on_telemetry(Sample(tel("idle", 0)))  # a peer with no camera: nothing to place
-    assert not node._decide_now.is_set() and "idle" not in node.policy.edges
-    # A link that stepped (the policy's step_ratio, 3x) needs a decision now; noise does not.
-    node._on_telemetry(Sample(tel("e1", 48).model_copy(update={"link_rate_bps": 6e6, "unix_s": 101.0})))
-    assert not node._decide_now.is_set()
-    node._on_telemetry(Sample(tel("e1", 47).model_copy(update={"link_rate_bps": 1e6, "unix_s": 102.0})))
-    assert node._decide_now.is_set()
-
-
 def test_eight_overloaded_edges_sharing_a_small_cloud_and_peers_do_not_flap() -> None:
     # The overload regime of the 8-edge test: nothing keeps up (local 1.1 s per 0.1 s frame),
     # the cloud slows with every edge on it (0.11 s × (1 + 0.3·n)) and has room for less than
