@@ -63,11 +63,18 @@ def test_edges_stream_a_replayed_recording_like_cameras(tmp_path: Path) -> None:
     assert cloud["fragments_stored"] == made and cloud["fragments_received"] == made
     assert cloud["fragments_rejected"] == 0
     assert (tmp_path / "run" / "mesh.ply").stat().st_size > 0
+    # The trajectory holds every frame of the edges in the world frame: the anchor always, the
+    # other edge once a loop closure joined it (in CI one edge got 14 frames through and did not join).
+    joined = [e for e, v in cloud["edges"].items() if v["joined"]]
+    assert joined, cloud["edges"]
     acc = report["accuracy"]
-    assert acc is not None and acc["trajectory_frames"] == sum(per_edge[e]["frames_done"] for e in per_edge)
+    assert acc is not None and acc["trajectory_frames"] == sum(per_edge[e]["frames_done"] for e in joined), (
+        joined,
+        {e: per_edge[e]["frames_done"] for e in per_edge},
+    )
     # Accuracy depends on how many frames the source dropped (the host's load): shown, not bounded.
     print(
         "replay@2:",
         {e: (per_edge[e]["frames_done"], per_edge[e]["frames_dropped_source"]) for e in per_edge},
-        f"ATE {acc['ate_rmse_m'] * 100:.1f} cm F {acc['fscore']:.3f}",
+        f"joined {joined} ATE {acc['ate_rmse_m'] * 100:.1f} cm F {acc['fscore']:.3f}",
     )
