@@ -228,6 +228,9 @@ class OffloadDone(Message):
     next_fragment_seq: NonNegInt
     frames_processed: NonNegInt
     frames_lost: NonNegInt
+    # The session's packets taken in, in an unbroken run from packet 0 (None: all that were
+    # sent, from a sender that does not say). The origin re-processes the others itself.
+    packets_processed: NonNegInt | None = None
     T_edge_cam_last: Annotated[np.ndarray, Array("float64", (4, 4))] | None = None
 
 

@@ -23,6 +23,9 @@ Handovers that lose nothing:
   and re-processes the kept packets itself, numbering fragments on from there, so that the
   cloud gets every frame once; the session's partial fragment, which died with the target, is
   rebuilt here. No end is sent for an abandoned session (the target must not flush its part).
+  A target that is still there but missed packets (sent into a router outage) takes in none
+  after the first one missing and answers the end with how many it took in
+  (``OffloadDone.packets_processed``); the edge re-processes the rest from there the same way.
 
 Emulated conditions (benchmarks and tests): ``link_rate_limit_bps`` / ``link_rate_schedule`` put
 every payload through a token bucket (:class:`LinkShaper`), so the measured link rate is the
@@ -647,6 +650,14 @@ class EdgeNode(Node):
         # Never behind our own count: a target that lost the session must not reuse numbers.
         next_seq = max(done.next_fragment_seq, self.pipeline.next_seq)
         T = done.T_edge_cam_last if done.T_edge_cam_last is not None else self.pipeline.T_edge_cam_last
+        taken = done.packets_processed
+        if taken is not None and taken < end.frames_sent:
+            # Some of the session's frames never reached it (sent into a router outage): its
+            # fragments hold packets 0 .. taken - 1; the rest are re-processed here from there.
+            with self._lock:
+                self._durable = (taken, next_seq, T) if taken else None
+            self._fall_back(f"{self.mode} took in {taken} of the {end.frames_sent} frames of session {end.session}")
+            return
         self.fragments_remote += next_seq - self.pipeline.next_seq
         if not end_of_stream and self._last_frame is not None:
             self.pipeline.resume(self._last_frame.color, self._last_frame.depth_m, T, next_seq)
@@ -654,6 +665,14 @@ class EdgeNode(Node):
             self.pipeline.next_seq = next_seq
         self.log.info("%s closed session %d (fragments from %d)", self.mode, self.offload_session, next_seq)
         self._close_session()
+
+    def _finish_stream(self) -> None:
+        """The stream's last frame was fused here, so a fragment is open to close the stream."""
+        last_frag = self.pipeline.finish(frames_total=self.frames_done)
+        if last_frag is not None:
+            self._send(last_frag)
+        else:
+            self.log.error("the source ended early, after a handover: the stream's end is not marked")
 
     def _close_session(self) -> None:
         with self._lock:
@@ -918,14 +937,12 @@ class EdgeNode(Node):
                 "stopped at frame %d of %d: stream left open", self.frames_done, self.frames_total
             )
         elif self.mode != "local":
+            fallbacks = self.offload_fallbacks
             self._end_offload(end_of_stream=True)  # only if the last frame never came
+            if self.offload_fallbacks > fallbacks:  # the rest was re-processed here: ours to end
+                self._finish_stream()
         elif self.frames_done:
-            # The last frame was fused here (see above), so a fragment is open to close the stream.
-            last_frag = self.pipeline.finish(frames_total=self.frames_done)
-            if last_frag is not None:
-                self._send(last_frag)
-            else:
-                self.log.error("the source ended early, after a handover: the stream's end is not marked")
+            self._finish_stream()
         self.t_run_end = time.time()
         if self.live:
             self.source.close()  # release the device

@@ -42,9 +42,14 @@ class OffloadSession:
     """One origin edge's open offload session on this node."""
 
     session: int
-    pipeline: EdgePipeline
-    next_packet: int = 0
+    pipeline: EdgePipeline | None  # None: the session's first packet never arrived here
+    next_packet: int = 0  # packets 0 .. next_packet - 1 were taken in, in order
     gaps: int = 0
+    # A packet went missing (a router outage, a start never seen): nothing after it is taken
+    # in, and the end's answer says how far the session got, so that the origin re-processes
+    # the rest itself instead of the map having a hole.
+    broken: bool = False
+    packets_refused: int = 0
 
 
 class OffloadWorkers:
@@ -126,17 +131,43 @@ class OffloadWorkers:
             self.log.warning("offloaded frame refused: %s", e)
             return None
         w = self.sessions.get(edge_id)
-        if pkt.fragment_seq_start is not None or w is None or w.session != pkt.session:
-            w = self.sessions[edge_id] = OffloadSession(
-                pkt.session, EdgePipeline(edge_id, frame.intrinsics, self.params)
-            )
-            w.pipeline.next_seq = pkt.fragment_seq_start or 0
+        starts = pkt.seq == 0 and (pkt.fragment_seq_start is not None or pkt.T_edge_cam_ref is not None)
+        if starts:
+            pipeline = EdgePipeline(edge_id, frame.intrinsics, self.params)
+            w = self.sessions[edge_id] = OffloadSession(pkt.session, pipeline)
+            pipeline.next_seq = pkt.fragment_seq_start or 0
             if pkt.T_edge_cam_ref is not None:
-                w.pipeline.resume(frame.color, frame.depth_m, pkt.T_edge_cam_ref, w.pipeline.next_seq)
+                pipeline.resume(frame.color, frame.depth_m, pkt.T_edge_cam_ref, pipeline.next_seq)
                 return None
+        elif w is None or w.session != pkt.session:
+            # Its start (the reference frame, or the first frame's fragment number) never came:
+            # where its fragments go is unknown, so none of its packets are taken in.
+            self.log.warning(
+                "offload session %d of %s: packet %d arrived without the session's start; "
+                "its frames are left to the origin",
+                pkt.session,
+                edge_id,
+                pkt.seq,
+            )
+            w = self.sessions[edge_id] = OffloadSession(pkt.session, None, broken=True)
+        assert w.pipeline is not None or w.broken
+        if not w.broken and pkt.seq > w.next_packet:
+            w.gaps += pkt.seq - w.next_packet
+            w.broken = True
+            self.log.warning(
+                "offload session %d of %s: packets %d..%d missing; from packet %d on its frames "
+                "are left to the origin",
+                pkt.session,
+                edge_id,
+                w.next_packet,
+                pkt.seq - 1,
+                w.next_packet,
+            )
+        if w.broken or pkt.seq < w.next_packet:  # after a hole, or a duplicate
+            w.packets_refused += 1
+            return None
+        assert w.pipeline is not None
         self.frames_received += 1
-        if pkt.seq != w.next_packet and w.next_packet:
-            w.gaps += abs(pkt.seq - w.next_packet)
         w.next_packet = pkt.seq + 1
         t0 = time.perf_counter()
         bg0 = w.pipeline.stats.background_cpu_s  # a fragment closed in a worker thread
@@ -177,18 +208,43 @@ class OffloadWorkers:
                 frames_processed=0,
                 frames_lost=end.frames_sent,
             )
-        frag = w.pipeline.finish(frames_total=end.frames_total) if end.end_of_stream else w.pipeline.flush()
+        if w.pipeline is None:  # its start never came: nothing of it was taken in
+            del self.sessions[end.edge_id]
+            known = self.resume_seq(end.edge_id)
+            return OffloadDone(
+                edge_id=end.edge_id,
+                session=end.session,
+                next_fragment_seq=known if known is not None else self._last_next_seq.get(end.edge_id, 0),
+                frames_processed=0,
+                frames_lost=end.frames_sent,
+                packets_processed=0,
+            )
+        # Packets sent that never arrived (the tail of a session cut off, or everything after
+        # a hole): the origin re-processes them from where this session stops, so the stream
+        # does not end here even if the origin said it does.
+        missing = max(0, end.frames_sent - w.next_packet)
+        if missing:
+            self.log.warning(
+                "offload session %d of %s: %d of its %d packets taken in; the origin re-processes the rest",
+                end.session,
+                end.edge_id,
+                w.next_packet,
+                end.frames_sent,
+            )
+        p = w.pipeline
+        frag = p.finish(frames_total=end.frames_total) if end.end_of_stream and not missing else p.flush()
         if frag is not None:
             self.on_fragment(frag)
         del self.sessions[end.edge_id]
-        self._last_next_seq[end.edge_id] = w.pipeline.next_seq
+        self._last_next_seq[end.edge_id] = p.next_seq
         done = OffloadDone(
             edge_id=end.edge_id,
             session=end.session,
-            next_fragment_seq=w.pipeline.next_seq,
-            frames_processed=w.pipeline.stats.frames,
-            frames_lost=w.pipeline.stats.frames_lost + w.gaps,
-            T_edge_cam_last=w.pipeline.T_edge_cam_last,
+            next_fragment_seq=p.next_seq,
+            frames_processed=p.stats.frames,
+            frames_lost=p.stats.frames_lost + missing,
+            packets_processed=w.next_packet,
+            T_edge_cam_last=p.T_edge_cam_last,
         )
         self._last_done[end.edge_id] = done
         return done

@@ -200,10 +200,16 @@ def test_scheduler_down_edges_carry_on(bench: Bench) -> None:
     _check_complete(bench, final)
 
 
-def test_router_down_30s_edges_buffer_then_everyone_reconnects(bench: Bench) -> None:
+@pytest.mark.parametrize("placement", ["scheduled", "cloud"])
+def test_router_down_30s_edges_buffer_then_everyone_reconnects(bench: Bench, placement: str) -> None:
     """The edges are cut off for 30 s (router stopped): they keep tracking, buffer their
-    fragments, spilling past a small memory bound to disk, and deliver them all afterwards."""
+    fragments, spilling past a small memory bound to disk, and deliver them all afterwards.
+    Offloading to the cloud, the frames they sent into the outage never arrive (the cloud's
+    liveliness may not even be seen to go): the cloud says how far each session got, and the
+    edges re-process the rest themselves."""
     bench.settings.edge.outbox_memory_bytes = 200_000
+    if placement == "cloud":
+        bench.settings.scheduler.fixed_placement = "cloud"
     bench.start()
     bench.wait(
         lambda st: "cloud" in st and st["cloud"].stats.get("fragments_stored", 0) >= 1, 120, "1 fragment"
@@ -216,6 +222,8 @@ def test_router_down_30s_edges_buffer_then_everyone_reconnects(bench: Bench) -> 
     final = bench.wait_finished()
     _check_complete(bench, final)
     st = bench.statuses()
-    assert sum(st[e].stats["outbox_spilled_total"] for e in bench.edges) > 0  # the bound was hit
+    if placement == "scheduled":  # (offloading, an edge keeps frames rather than fragments)
+        assert sum(st[e].stats["outbox_spilled_total"] for e in bench.edges) > 0  # the bound was hit
     assert all(st[e].stats["frames_done"] == FRAMES // 2 for e in bench.edges)  # kept tracking
     assert all(st[e].stats["fragments_unacked"] == 0 for e in bench.edges)
+    assert all(st[e].stats["replay_kept"] == 0 for e in bench.edges)

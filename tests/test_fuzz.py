@@ -257,6 +257,7 @@ offload_dones = st.builds(
     next_fragment_seq=nonneg,
     frames_processed=nonneg,
     frames_lost=nonneg,
+    packets_processed=st.none() | nonneg,
     T_edge_cam_last=st.none() | poses,
 )
 offload_progress = st.builds(
@@ -364,6 +365,7 @@ def random_message(cls: type[Message], rng: np.random.Generator) -> Message:
             next_fragment_seq=int(rng.integers(0, 10**6)),
             frames_processed=int(rng.integers(0, 10**6)),
             frames_lost=int(rng.integers(0, 99)),
+            packets_processed=_maybe(rng, int(rng.integers(0, 10**6))),
             T_edge_cam_last=_maybe(rng, _rng_pose(rng)),
         )
     if cls is OffloadProgress:

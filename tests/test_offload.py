@@ -113,10 +113,20 @@ class FakeCloud:
     drops its worker state and queue (what a SIGKILL does) and its liveliness token; the store
     survives, as the cloud's SQLite does."""
 
-    def __init__(self, bus: FakeBus, keys: Keys, params: EdgeParams, kill_after_packets: int | None) -> None:
+    def __init__(
+        self,
+        bus: FakeBus,
+        keys: Keys,
+        params: EdgeParams,
+        kill_after_packets: int | None,
+        lose_packets: range = range(0),
+    ) -> None:
         self.bus, self.keys, self.params = bus, keys, params
         self.store: dict[tuple[str, int], Fragment] = {}
         self.kill_after_packets = kill_after_packets
+        # Frame packets (by seq, the reference frame aside) lost on the way, the target alive
+        # and its liveliness never lost: what a router outage does to a client's puts.
+        self.lose_packets = lose_packets
         self.packets = 0
         self.killed = threading.Event()
         self.alive = True
@@ -141,7 +151,10 @@ class FakeCloud:
 
     def _on_frames(self, sample: _Sample) -> None:
         if self.alive:
-            self._q.put(decode(sample.payload.to_bytes(), (FramePacket, OffloadEnd)))
+            msg = decode(sample.payload.to_bytes(), (FramePacket, OffloadEnd))
+            if isinstance(msg, FramePacket) and msg.T_edge_cam_ref is None and msg.seq in self.lose_packets:
+                return
+            self._q.put(msg)
 
     def _loop(self) -> None:
         while True:
@@ -188,7 +201,11 @@ def small_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _run_edge(
-    scene_dir: Path, tmp_path: Path, kill_after_packets: int | None, restart_after_s: float = 0.3
+    scene_dir: Path,
+    tmp_path: Path,
+    kill_after_packets: int | None,
+    restart_after_s: float = 0.3,
+    lose_packets: range = range(0),
 ) -> tuple[EdgeNode, FakeCloud]:
     s = Settings()
     s.edge.dataset = str(scene_dir)
@@ -196,7 +213,7 @@ def _run_edge(
     s.edge.ack_timeout_s = 0.3
     s.edge.params.fragment_frames = 5
     bus = FakeBus()
-    cloud = FakeCloud(bus, Keys(s.site), s.edge.params, kill_after_packets)
+    cloud = FakeCloud(bus, Keys(s.site), s.edge.params, kill_after_packets, lose_packets)
     edge = EdgeNode(s)
     edge.placement = "cloud"  # as if the scheduler said so (no decision time: never stale)
     edge.session = FakeSession(bus)  # type: ignore[assignment]
@@ -254,6 +271,33 @@ def test_cloud_killed_mid_session_no_frame_lost_or_fused_twice(
     assert st["offload_fallbacks"] == 1 and st["frames_replayed"] > 0, st
     assert st["fragments_unacked"] == 0 and st["replay_kept"] == 0
     assert all(np.all(np.isfinite(f.T_frag_cam)) for f in cloud.store.values())
+
+
+@pytest.mark.parametrize("lost", [range(12, 15), range(20, SMALL_FRAMES)], ids=["hole", "tail"])
+def test_frames_lost_on_the_way_are_reprocessed_at_the_edge(small_scene: Path, tmp_path: Path, lost: range) -> None:
+    """Packets lost between a live edge and a live cloud (a router outage; no liveliness lost):
+    the cloud takes in nothing after the first one missing and says how far it got when the
+    session ends; the edge fuses the rest itself. Every frame once, the stream closed once."""
+    edge, cloud = _run_edge(small_scene, tmp_path, kill_after_packets=None, lose_packets=lost)
+    _check_stream(cloud, SMALL_FRAMES)
+    st = edge.stats()
+    # Offloaded: frames 0 .. SMALL_FRAMES - 2 as packets 0 ..; re-processed here: from the first lost.
+    assert st["offload_fallbacks"] == 1 and st["frames_replayed"] == SMALL_FRAMES - 1 - lost.start, st
+    assert st["fragments_unacked"] == 0 and st["replay_kept"] == 0
+
+
+def test_a_session_whose_start_never_came_is_left_to_the_origin() -> None:
+    cfg = SyntheticConfig.from_preset("room", frames=4, laps=0.1, width=160, height=120, fps_hz=10.0)
+    from edge_node.offload import encode_frame
+
+    got: list[Fragment] = []
+    w = OffloadWorkers(EdgeParams(fragment_frames=2), got.append, logging.getLogger("t"))
+    frames = list(SyntheticSource(cfg))
+    for i, frame in enumerate(frames[1:], start=1):  # packet 0 (the session's start) lost
+        assert w.handle(encode_frame(frame, "edge0", i, session=5)) is None
+    done = w.handle(OffloadEnd(edge_id="edge0", session=5, frames_sent=4, end_of_stream=False))
+    assert got == [] and w.frames_received == 0
+    assert done.packets_processed == 0 and done.frames_lost == 4 and done.T_edge_cam_last is None
 
 
 def test_progress_names_the_packets_each_fragment_holds() -> None:
