@@ -80,6 +80,11 @@ PROBE_BYTES = 32 * 1024
 # How long a stopped live edge waits for its last fragments' acks before it exits (within a
 # container runtime's stop grace period, 10 s by default).
 LIVE_STOP_DRAIN_S = 5.0
+# After its first measurement (frame 1 tracked) an edge waits this long for the scheduler's
+# first decision before frame 2, so that an edge told to offload does not fuse more frames
+# itself first (on a weak device each costs several offloaded ones). Telemetry goes out at once
+# and the scheduler decides on a new edge's first telemetry, so the wait is a round trip.
+FIRST_DECISION_WAIT_S = 0.2
 # How often an offload session's end is re-sent while the target has not answered.
 END_RESEND_S = 3.0
 
@@ -272,6 +277,7 @@ class EdgeNode(Node):
         self.placement = "local"
         self.decision_seq = -1
         self.decisions_received = 0
+        self._first_decision = threading.Event()
         self.last_decision_unix_s: float | None = None
         self.fallbacks = 0
         # None: not known ahead (a live stream).
@@ -466,6 +472,7 @@ class EdgeNode(Node):
         self.decision_seq = d.seq
         self.decisions_received += 1
         self.last_decision_unix_s = time.time()
+        self._first_decision.set()
         if d.placement != self.placement:
             self.log.info("scheduler decision: %s (%s)", d.placement, d.reason)
         self.placement = d.placement
@@ -825,7 +832,8 @@ class EdgeNode(Node):
 
     def _telemetry(self) -> None:
         self._check_scheduler()
-        recent = self.local_ms[-30:]
+        # The first frame (no tracking, lazy initialisation) is not a measure of the others.
+        recent = (self.local_ms[1:] if len(self.local_ms) > 1 else self.local_ms)[-30:]
         served = self.peer_workers.frame_ms[-30:]
         exec_ms: dict[str, float] = {}
         if recent:
@@ -911,8 +919,10 @@ class EdgeNode(Node):
             self.raw_rgbd_bytes += frame.color.nbytes + frame.depth_m.size * 2  # 16-bit depth
             if self.frames_done % 30 == 0:
                 self._measure_offload_size(frame)
-            if self.frames_done in (3, 10):
+            if self.frames_done in (2, 10):
                 self._telemetry()  # a first measurement for the scheduler, before the periodic one
+                if self.frames_done == 2 and self.settings.edge.follow_scheduler:
+                    self._first_decision.wait(FIRST_DECISION_WAIT_S)
             if self.mode != "local" and self._target_lost.is_set():
                 t0 = time.time()
                 self._fall_back(f"{self.mode} lost its liveliness")

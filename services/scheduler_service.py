@@ -66,7 +66,7 @@ class SchedulerNode(Node):
         self.limits = settings.limits()
         self._profiles: dict[str, DeviceProfile] = {}
         self._lock = threading.Lock()
-        self._decide_now = threading.Event()  # a node was lost: decide before the interval is up
+        self._decide_now = threading.Event()  # a node lost or a new edge: decide before the interval
         self._seq = 0
         self._last_sent: dict[str, tuple[str, float]] = {}
         self.telemetry_received = 0
@@ -99,6 +99,9 @@ class SchedulerNode(Node):
         try:
             with self._lock:
                 if tel.role == "edge":
+                    # A new edge waits for its first decision (services.edge): decide at once.
+                    if tel.frames_left != 0 and tel.node_id not in self.policy.edges:
+                        self._decide_now.set()
                     if tel.frames_left == 0:
                         # Nothing left to place (an idle peer, a finished camera): a target only.
                         self.policy.remove_edge(tel.node_id)
@@ -221,7 +224,8 @@ class SchedulerNode(Node):
         )
 
     def _decide_loop(self) -> None:
-        """Decide every ``decide_interval_s``, or at once when a node was lost."""
+        """Decide every ``decide_interval_s``, or at once when a node was lost or a new edge
+        reported."""
         interval = self.settings.scheduler.decide_interval_s
         while not self.stop.is_set():
             self._decide_now.wait(interval)

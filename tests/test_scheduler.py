@@ -955,6 +955,47 @@ def test_scheduler_service_forgets_a_node_whose_liveliness_goes() -> None:
     assert node.policy.decide(100.0)["e1"].placement == LOCAL
 
 
+def test_scheduler_service_decides_at_once_for_a_new_edge() -> None:
+    """A new edge waits for its first decision (services.edge): its first telemetry makes one
+    due now; later telemetry, and that of a camera with nothing left, does not."""
+    import zenoh
+
+    from proto import Telemetry, encode
+    from services.config import Settings
+    from services.scheduler_service import SchedulerNode
+
+    class Sample:
+        def __init__(self, tel: Telemetry) -> None:
+            self.key_expr = "t"
+            self.payload = zenoh.ZBytes(encode(tel))
+
+    def tel(node: str, frames_left: int) -> Telemetry:
+        return Telemetry(
+            node_id=node,
+            role="edge",
+            profile="jetson-orin-nano",
+            unix_s=100.0,
+            cpu_load=0.5,
+            queue_depth=0,
+            frames_behind=0,
+            exec_ms={"frame": 40.0},
+            link_rate_bps=10e6,
+            bytes_sent=0,
+            frames_done=2,
+            fps_target=10.0,
+            frames_left=frames_left,
+        )
+
+    node = SchedulerNode(Settings())
+    node._on_telemetry(Sample(tel("e1", 50)))
+    assert "e1" in node.policy.edges and node._decide_now.is_set()
+    node._decide_now.clear()
+    node._on_telemetry(Sample(tel("e1", 49)))  # known: the periodic round decides
+    assert not node._decide_now.is_set()
+    node._on_telemetry(Sample(tel("idle", 0)))  # a peer with no camera: nothing to place
+    assert not node._decide_now.is_set() and "idle" not in node.policy.edges
+
+
 def test_eight_overloaded_edges_sharing_a_small_cloud_and_peers_do_not_flap() -> None:
     # The overload regime of the 8-edge test: nothing keeps up (local 1.1 s per 0.1 s frame),
     # the cloud slows with every edge on it (0.11 s × (1 + 0.3·n)) and has room for less than
