@@ -23,6 +23,8 @@ Handovers that lose nothing:
   and re-processes the kept packets itself, numbering fragments on from there, so that the
   cloud gets every frame once; the session's partial fragment, which died with the target, is
   rebuilt here. No end is sent for an abandoned session (the target must not flush its part).
+  An edge cut off from its router (a client hears of no liveliness change then) treats its
+  target as gone the same way, and offloads again once the router is back.
   A target that is still there but missed packets (sent into a router outage) takes in none
   after the first one missing and answers the end with how many it took in
   (``OffloadDone.packets_processed``); the edge re-processes the rest from there the same way.
@@ -553,8 +555,23 @@ class EdgeNode(Node):
         if put_s > 0.25 * self.settings.edge.ack_timeout_s:
             box.mark_sent(seq, time.time())
 
+    def _cut_off(self) -> bool:
+        """A client with no router (or peer) connected: every offload target is out of reach.
+
+        A Zenoh client cut off from its router hears of no liveliness change (measured here:
+        its session's routers go within 0.1 s, no token's DELETE ever comes), so an edge that
+        went on offloading would send its frames into the outage.
+        """
+        if self.settings.zenoh.mode != "client" or self.session is None:
+            return False
+        try:
+            info = self.session.info
+            return not list(info.routers_zid()) and not list(info.peers_zid())
+        except AttributeError:  # a stand-in session (tests)
+            return False
+
     def _wanted_mode(self) -> str:
-        if not self.settings.edge.follow_scheduler:
+        if not self.settings.edge.follow_scheduler or self._cut_off():
             return "local"
         p = self.placement
         target = self._target_node(p)
@@ -635,8 +652,9 @@ class EdgeNode(Node):
         # stream hanging; a target that already closed the session answers a duplicate with
         # the same reply (or as an unknown session, which is ignored here).
         while not self._done.wait(0.1):
-            if self._target_lost.is_set():
-                self._fall_back(f"{self.mode} lost its liveliness while closing session {end.session}")
+            if self._target_lost.is_set() or self._cut_off():
+                why = "lost its liveliness" if self._target_lost.is_set() else "out of reach (router lost)"
+                self._fall_back(f"{self.mode} {why} while closing session {end.session}")
                 return
             if time.time() >= deadline or self.stop.is_set():
                 break
@@ -663,7 +681,9 @@ class EdgeNode(Node):
             # fragments hold packets 0 .. taken - 1; the rest are re-processed here from there.
             with self._lock:
                 self._durable = (taken, next_seq, T) if taken else None
-            self._fall_back(f"{self.mode} took in {taken} of the {end.frames_sent} frames of session {end.session}")
+            self._fall_back(
+                f"{self.mode} took in {taken} of the {end.frames_sent} frames of session {end.session}"
+            )
             return
         self.fragments_remote += next_seq - self.pipeline.next_seq
         if not end_of_stream and self._last_frame is not None:
@@ -923,9 +943,12 @@ class EdgeNode(Node):
                 self._telemetry()  # a first measurement for the scheduler, before the periodic one
                 if self.frames_done == 2 and self.settings.edge.follow_scheduler:
                     self._first_decision.wait(FIRST_DECISION_WAIT_S)
-            if self.mode != "local" and self._target_lost.is_set():
+            cut = self.mode != "local" and not self._target_lost.is_set() and self._cut_off()
+            if cut or (self.mode != "local" and self._target_lost.is_set()):
                 t0 = time.time()
-                self._fall_back(f"{self.mode} lost its liveliness")
+                self._fall_back(
+                    f"{self.mode} {'out of reach (router lost)' if cut else 'lost its liveliness'}"
+                )
                 self._pace_offset_s += time.time() - t0
             # The stream's last frame is fused here, so that its final fragment is ours.
             want = "local" if last else self._wanted_mode()

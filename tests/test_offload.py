@@ -65,8 +65,11 @@ class FakeBus:
     def __init__(self) -> None:
         self.subs: list[tuple[zenoh.KeyExpr, Callable[[Any], None]]] = []
         self.live_subs: list[tuple[zenoh.KeyExpr, Callable[[Any], None]]] = []
+        self.cut = False  # the router is down: nothing is delivered, no liveliness change either
 
     def deliver(self, key: str, data: bytes) -> None:
+        if self.cut:
+            return
         ke = zenoh.KeyExpr(key)
         for sub_ke, handler in list(self.subs):
             if sub_ke.intersects(ke):
@@ -96,6 +99,23 @@ class FakeSession:
     def liveliness(self) -> _Liveliness:
         return _Liveliness(self.bus)
 
+    @property
+    def info(self) -> _Info:
+        return _Info(self.bus)
+
+
+class _Info:
+    """``session.info``: the routers a client is connected to (none while the bus is cut)."""
+
+    def __init__(self, bus: FakeBus) -> None:
+        self.bus = bus
+
+    def routers_zid(self) -> list[str]:
+        return [] if self.bus.cut else ["router"]
+
+    def peers_zid(self) -> list[str]:
+        return []
+
 
 class _Liveliness:
     def __init__(self, bus: FakeBus) -> None:
@@ -120,6 +140,7 @@ class FakeCloud:
         params: EdgeParams,
         kill_after_packets: int | None,
         lose_packets: range = range(0),
+        cut_after_packets: int | None = None,
     ) -> None:
         self.bus, self.keys, self.params = bus, keys, params
         self.store: dict[tuple[str, int], Fragment] = {}
@@ -127,6 +148,8 @@ class FakeCloud:
         # Frame packets (by seq, the reference frame aside) lost on the way, the target alive
         # and its liveliness never lost: what a router outage does to a client's puts.
         self.lose_packets = lose_packets
+        # After this many packets the router goes down for a second (FakeBus.cut).
+        self.cut_after_packets = cut_after_packets
         self.packets = 0
         self.killed = threading.Event()
         self.alive = True
@@ -170,6 +193,9 @@ class FakeCloud:
                 self.packets += 1
                 if self.kill_after_packets is not None and self.packets == self.kill_after_packets:
                     self.kill()
+                if self.packets == self.cut_after_packets:
+                    self.bus.cut = True
+                    threading.Timer(1.0, setattr, (self.bus, "cut", False)).start()
 
     def kill(self) -> None:
         self.alive = False
@@ -206,14 +232,17 @@ def _run_edge(
     kill_after_packets: int | None,
     restart_after_s: float = 0.3,
     lose_packets: range = range(0),
+    cut_after_packets: int | None = None,
+    realtime: bool = False,
 ) -> tuple[EdgeNode, FakeCloud]:
     s = Settings()
+    s.edge.realtime = realtime
     s.edge.dataset = str(scene_dir)
     s.edge.spill_dir = tmp_path / "spill"
     s.edge.ack_timeout_s = 0.3
     s.edge.params.fragment_frames = 5
     bus = FakeBus()
-    cloud = FakeCloud(bus, Keys(s.site), s.edge.params, kill_after_packets, lose_packets)
+    cloud = FakeCloud(bus, Keys(s.site), s.edge.params, kill_after_packets, lose_packets, cut_after_packets)
     edge = EdgeNode(s)
     edge.placement = "cloud"  # as if the scheduler said so (no decision time: never stale)
     edge.session = FakeSession(bus)  # type: ignore[assignment]
@@ -274,7 +303,9 @@ def test_cloud_killed_mid_session_no_frame_lost_or_fused_twice(
 
 
 @pytest.mark.parametrize("lost", [range(12, 15), range(20, SMALL_FRAMES)], ids=["hole", "tail"])
-def test_frames_lost_on_the_way_are_reprocessed_at_the_edge(small_scene: Path, tmp_path: Path, lost: range) -> None:
+def test_frames_lost_on_the_way_are_reprocessed_at_the_edge(
+    small_scene: Path, tmp_path: Path, lost: range
+) -> None:
     """Packets lost between a live edge and a live cloud (a router outage; no liveliness lost):
     the cloud takes in nothing after the first one missing and says how far it got when the
     session ends; the edge fuses the rest itself. Every frame once, the stream closed once."""
@@ -283,6 +314,24 @@ def test_frames_lost_on_the_way_are_reprocessed_at_the_edge(small_scene: Path, t
     st = edge.stats()
     # Offloaded: frames 0 .. SMALL_FRAMES - 2 as packets 0 ..; re-processed here: from the first lost.
     assert st["offload_fallbacks"] == 1 and st["frames_replayed"] == SMALL_FRAMES - 1 - lost.start, st
+    assert st["fragments_unacked"] == 0 and st["replay_kept"] == 0
+
+
+def test_an_edge_cut_off_from_its_router_fuses_locally_until_it_is_back(
+    small_scene: Path, tmp_path: Path
+) -> None:
+    """The router goes down for a second after 8 packets: the edge sees its session lose the
+    router (no liveliness change comes), falls back at once from the last stored fragment, fuses
+    locally while cut off, and offloads again in a new session once the router is back."""
+    # At the recorded 10 Hz the outage spans about 10 frames.
+    edge, cloud = _run_edge(
+        small_scene, tmp_path, kill_after_packets=None, cut_after_packets=8, realtime=True
+    )
+    _check_stream(cloud, SMALL_FRAMES)
+    st = edge.stats()
+    assert st["offload_fallbacks"] == 1 and st["frames_replayed"] > 0, st
+    assert edge.offload_session >= 2, edge.offload_session  # offloading again after the outage
+    assert st["frames_offloaded"] < SMALL_FRAMES - 1, st  # some fused here while cut off
     assert st["fragments_unacked"] == 0 and st["replay_kept"] == 0
 
 
