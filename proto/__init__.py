@@ -44,6 +44,7 @@ from proto.messages import (
     OffloadProgress,
     Placement,
     Role,
+    StreamHead,
     Telemetry,
     is_rigid,
 )
@@ -81,6 +82,7 @@ __all__ = [
     "ProtoError",
     "Role",
     "SchemaMismatch",
+    "StreamHead",
     "Telemetry",
     "TruncatedPayload",
     "VersionMismatch",

@@ -63,6 +63,14 @@ class Keys:
         """Where edge ``edge_id`` publishes its fragment number ``seq``."""
         return f"{self.prefix}/edge/{validate_segment(edge_id, 'edge_id')}/fragment/{_seq(seq)}"
 
+    def stream_head(self, edge_id: str) -> str:
+        """Where an edge asks the cloud how far its stream is stored (a queryable)."""
+        return f"{self.prefix}/edge/{validate_segment(edge_id, 'edge_id')}/stream"
+
+    def stream_heads_all(self) -> str:
+        """Every edge's stream head (the cloud's queryable)."""
+        return f"{self.prefix}/edge/*/stream"
+
     def fragments_all(self) -> str:
         """Every edge's fragments (the cloud subscribes here)."""
         return f"{self.prefix}/edge/*/fragment/*"
@@ -211,11 +219,11 @@ def node_id_from_key(key: str) -> str:
 
 
 def edge_id_from_key(key: str) -> str:
-    """The edge id of a ``decision``, ``ack``, ``frames`` or ``fragment`` key."""
+    """The edge id of a ``decision``, ``ack``, ``frames``, ``stream`` or ``fragment`` key."""
     parts = _split(key)
     if len(parts) == 5 and parts[3] in _EDGE_KINDS:
         return validate_segment(parts[4], "edge_id")
-    if len(parts) == 6 and parts[3] == "edge" and parts[5] == "frames":
+    if len(parts) == 6 and parts[3] == "edge" and parts[5] in ("frames", "stream"):
         return validate_segment(parts[4], "edge_id")
     if len(parts) == 7 and parts[3] == "edge" and parts[5] == "fragment":
         return parse_fragment_key(key)[1]

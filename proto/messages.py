@@ -36,6 +36,7 @@ __all__ = [
     "OffloadEnd",
     "Placement",
     "Role",
+    "StreamHead",
     "Telemetry",
     "is_rigid",
 ]
@@ -232,6 +233,34 @@ class OffloadDone(Message):
     # sent, from a sender that does not say). The origin re-processes the others itself.
     packets_processed: NonNegInt | None = None
     T_edge_cam_last: Annotated[np.ndarray, Array("float64", (4, 4))] | None = None
+
+
+class StreamHead(Message):
+    """The cloud's answer to an edge that starts (again): how far its stream is stored.
+
+    Fragments ``0 .. next_seq - 1`` are stored in an unbroken run; the last of them ends with
+    frame ``last_frame_index`` at ``T_edge_cam_last`` (the edge's own frame), and ``final`` says
+    that the stream's end is among them. A restarted edge resumes after that frame instead of
+    making its stream again from frame 0 (which a placement that differs this time would cut
+    into other fragments under the same numbers).
+    """
+
+    schema_name: ClassVar[str] = "edgerecon.StreamHead"
+    schema_version: ClassVar[int] = 1
+
+    edge_id: Identifier
+    next_seq: NonNegInt
+    last_frame_index: NonNegInt | None = None
+    T_edge_cam_last: Annotated[np.ndarray, Array("float64", (4, 4))] | None = None
+    final: bool = False
+
+    @model_validator(mode="after")
+    def _head_complete(self) -> StreamHead:
+        if self.next_seq > 0 and (self.last_frame_index is None or self.T_edge_cam_last is None):
+            raise PydanticCustomError(
+                "stream_head", "a stored stream (next_seq > 0) needs last_frame_index and T_edge_cam_last"
+            )
+        return self
 
 
 class OffloadProgress(Message):
@@ -510,5 +539,6 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         MeshUpdate,
         MeshBlob,
         NodeStatus,
+        StreamHead,
     )
 }

@@ -45,11 +45,12 @@ from proto import (
     MeshUpdate,
     OffloadEnd,
     ProtoError,
+    StreamHead,
     Telemetry,
     decode,
     encode,
 )
-from proto.keys import parse_fragment_key, parse_relay_fragment_key
+from proto.keys import edge_id_from_key, parse_fragment_key, parse_relay_fragment_key
 from proto.sealing import SealingError, is_sealed, load_key, open_sealed
 from scheduler.profiles import load_profile
 from services.config import Settings
@@ -94,9 +95,14 @@ class CloudNode(Node):
         self.fragment_to_mesh_ms: list[float] = []
         self._finalize: list[zenoh.Query] = []
         self._ends: list[tuple[str, int, int | None]] = []  # replayed stream ends (see _ingest_fragment)
+        # What each stored fragment ends with (its last frame's index and pose, final or not)
+        # and each stream end the store holds: the answer to an edge that starts again.
+        self._heads: dict[str, dict[int, tuple[int, np.ndarray, bool]]] = {}
+        self._stored_ends: dict[str, int] = {}
         self.device = load_profile(cs.profile)
         # Frames offloaded by edges: tracked and fused here with the edge's own pipeline code.
-        self.frames_inbox: queue.Queue[FramePacket | OffloadEnd] = queue.Queue(maxsize=256)
+        # (A stream-head query travels the same queue: see _on_stream_query.)
+        self.frames_inbox: queue.Queue[FramePacket | OffloadEnd | zenoh.Query] = queue.Queue(maxsize=256)
         self.workers = OffloadWorkers(
             settings.edge.params, self._ingest_local, self.log, resume_seq=self._held_next_seq
         )
@@ -183,6 +189,8 @@ class CloudNode(Node):
             self._reject(key, f"payload is {frag.edge_id}/{frag.seq} but the key says {edge_id}/{seq}", None)
             return
         new = self.store.put(edge_id, seq, data)  # the opened bytes: one format in the store
+        if new:
+            self._note_stored(frag)
         assert self.session is not None
         ack = Ack(edge_id=edge_id, seq=seq, status="stored" if new else "duplicate")
         self.session.put(self.keys.ack(edge_id), encode(ack), congestion_control=BLOCK)
@@ -194,6 +202,55 @@ class CloudNode(Node):
                 # A restarted edge's replayed end, on a seq stored before without it.
                 with self._lock:
                     self._ends.append((edge_id, seq, frag.frames_total))
+                    self._stored_ends.setdefault(edge_id, seq)
+
+    def _note_stored(self, frag: Fragment) -> None:
+        if not len(frag.frame_indices):
+            return
+        head = (int(frag.frame_indices[-1]), frag.T_edge_frag @ frag.T_frag_cam[-1], bool(frag.final))
+        with self._lock:
+            self._heads.setdefault(frag.edge_id, {})[frag.seq] = head
+
+    def stream_head(self, edge_id: str) -> StreamHead:
+        """How far ``edge_id``'s stream is stored: the unbroken run of fragments from seq 0."""
+        with self._lock:
+            heads = self._heads.get(edge_id, {})
+            n = 0
+            while n in heads:
+                n += 1
+            end = self._stored_ends.get(edge_id)
+        if n == 0:
+            return StreamHead(edge_id=edge_id, next_seq=0)
+        index, T, final = heads[n - 1]
+        return StreamHead(
+            edge_id=edge_id,
+            next_seq=n,
+            last_frame_index=index,
+            T_edge_cam_last=T,
+            final=final or (end is not None and end < n),
+        )
+
+    def _on_stream_query(self, query: zenoh.Query) -> None:
+        """An edge starting (again) asks how far its stream is stored. Answered by the offload
+        worker, behind the frames queued before the question: a restarted edge's old session
+        may still have frames here, and the fragments they close must be in the answer (else
+        the edge would make them again, cut otherwise). Then that session is dropped."""
+        try:
+            edge_id_from_key(str(query.key_expr))
+        except ProtoError as e:
+            self.log.warning("refused stream query on %s: %s", query.key_expr, e)
+            return
+        try:
+            self.frames_inbox.put(query, timeout=1.0)
+        except queue.Full:  # the worker is far behind: what is stored now
+            self._answer_stream_query(query)
+
+    def _answer_stream_query(self, query: zenoh.Query) -> None:
+        edge_id = edge_id_from_key(str(query.key_expr))
+        try:
+            query.reply(self.keys.stream_head(edge_id), encode(self.stream_head(edge_id), limits=self.limits))
+        finally:
+            query.drop()  # the query's end goes out now, not when the object is collected
 
     def _enqueue(self, frag: Fragment, t_recv: float) -> None:
         """A stored fragment for the main thread: in memory if the inbox has room (and nothing
@@ -260,6 +317,7 @@ class CloudNode(Node):
         a received one (the offload worker thread never touches the map)."""
         payload = encode(frag, limits=self.limits)
         if self.store.put(frag.edge_id, frag.seq, payload):
+            self._note_stored(frag)
             self._enqueue(frag, time.time())
 
     def _held_next_seq(self, edge_id: str) -> int | None:
@@ -281,6 +339,15 @@ class CloudNode(Node):
             try:
                 msg = self.frames_inbox.get(timeout=0.2)
             except queue.Empty:
+                continue
+            if isinstance(msg, zenoh.Query):
+                edge_id = edge_id_from_key(str(msg.key_expr))
+                if self.workers.sessions.pop(edge_id, None) is not None:
+                    self.log.info("%s started again: its open offload session dropped", edge_id)
+                try:
+                    self._answer_stream_query(msg)
+                except zenoh.ZError as e:
+                    self.log.warning("stream head for %s not sent: %s", edge_id, e)
                 continue
             t0 = time.perf_counter()
             try:
@@ -329,11 +396,13 @@ class CloudNode(Node):
         for edge_id, seq, payload in self.store.iter_all():
             try:
                 frag = decode(payload, Fragment, limits=self.limits)
+                self._note_stored(frag)
                 self.fusion.add_fragment(frag)
                 self.reloaded += 1
             except (ProtoError, ValueError) as e:
                 self.log.error("stored fragment %s/%d unreadable: %s", edge_id, seq, e)
         for edge_id, final_seq, frames_total in self.store.iter_ends():
+            self._stored_ends.setdefault(edge_id, final_seq)
             self.fusion.mark_end(edge_id, final_seq, frames_total)
         if self.reloaded:
             # Their loop candidates are queued: the slow path verifies them behind new fragments.
@@ -592,6 +661,7 @@ class CloudNode(Node):
             s.declare_subscriber(self.keys.frames_all(), self._on_frames),
             s.declare_queryable(self.keys.mesh(), self._on_mesh_query),
             s.declare_queryable(self.keys.control(self.node_id, "finalize"), self._on_finalize),
+            s.declare_queryable(self.keys.stream_heads_all(), self._on_stream_query),
         ]
         interval = self.settings.cloud.mesh_interval_s
         self.every(self.settings.telemetry_interval_s, self._telemetry)

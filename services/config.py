@@ -66,6 +66,17 @@ class EdgeSection(BaseModel):
     offload_done_timeout_s: float = Field(60.0, gt=0)
     decision_timeout_s: float = Field(6.0, gt=0, description="no decision this long: fall back to local")
     drain_timeout_s: float = Field(120.0, gt=0)
+    resume_from_cloud: bool = Field(
+        True,
+        description="a recording: ask the cloud at start how far this edge's stream is stored and go "
+        "on after its last stored frame (a restarted edge), instead of from frame 0",
+    )
+    resume_timeout_s: float = Field(
+        30.0,
+        gt=0,
+        description="how long to wait for the cloud's answer (it comes behind the frames the cloud "
+        "still holds of this edge's last run; with no cloud up the query ends at once)",
+    )
     drop_behind_s: float | None = Field(
         None,
         gt=0,

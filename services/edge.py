@@ -65,6 +65,7 @@ from proto import (
     OffloadEnd,
     OffloadProgress,
     ProtoError,
+    StreamHead,
     Telemetry,
     decode,
     encode,
@@ -286,6 +287,7 @@ class EdgeNode(Node):
         self.frames_total: int | None = 0 if es.serve_only else (None if self.live else len(self.source))
         self.frames_done = 0
         self.frames_seen = 0
+        self.frames_resumed = 0  # frames skipped at start: the cloud had them stored
         self.frames_dropped = 0
         self.raw_rgbd_bytes = 0
         self.t_run_start = time.time()
@@ -693,9 +695,34 @@ class EdgeNode(Node):
         self.log.info("%s closed session %d (fragments from %d)", self.mode, self.offload_session, next_seq)
         self._close_session()
 
+    def _stored_head(self) -> StreamHead | None:
+        """Where this edge's stream stands in the cloud's store (``edge.resume_from_cloud``):
+        None to start from frame 0 (nothing stored, a live source, or no answer in time)."""
+        es = self.settings.edge
+        if es.serve_only or self.live or not es.resume_from_cloud or self.session is None:
+            return None
+        head: StreamHead | None = None
+        try:
+            for rep in self.session.get(self.keys.stream_head(self.node_id), timeout=es.resume_timeout_s):
+                if rep.ok is not None:
+                    head = decode(rep.ok.payload.to_bytes(), StreamHead, limits=self.limits)
+                    break
+        except (ProtoError, zenoh.ZError) as e:
+            self.log.warning("the cloud's stream head unreadable (%s): starting from frame 0", e)
+            return None
+        if head is None or head.next_seq == 0 or head.edge_id != self.node_id:
+            return None
+        if head.final:
+            self.log.info("stream already complete in the cloud's store (%d fragments)", head.next_seq)
+        else:
+            self.log.info(
+                "resuming after frame %d: %d fragments already stored", head.last_frame_index, head.next_seq
+            )
+        return head
+
     def _finish_stream(self) -> None:
         """The stream's last frame was fused here, so a fragment is open to close the stream."""
-        last_frag = self.pipeline.finish(frames_total=self.frames_done)
+        last_frag = self.pipeline.finish(frames_total=self.frames_done + self.frames_resumed)
         if last_frag is not None:
             self._send(last_frag)
         else:
@@ -923,6 +950,7 @@ class EdgeNode(Node):
                 shaper.start()
         if not self.settings.edge.serve_only:
             self._probe_links()
+        head = self._stored_head()
         self.every(self.settings.telemetry_interval_s, self._telemetry)
         self.every(min(0.5, self.settings.edge.ack_timeout_s / 2), self._resend_due)
         # A live source paces itself (and drops late frames); a recording is paced here.
@@ -930,6 +958,17 @@ class EdgeNode(Node):
         for frame in [] if self.settings.edge.serve_only else self.source:
             if self.stop.is_set():
                 break
+            if head is not None:  # already in the cloud's store: only the last one is read
+                self.frames_seen += 1
+                self.frames_resumed += 1
+                self._pace_offset_s -= period  # no capture time waited for
+                if head.final or frame.index < head.last_frame_index:
+                    continue
+                assert head.T_edge_cam_last is not None
+                self.pipeline.resume(frame.color, frame.depth_m, head.T_edge_cam_last, head.next_seq)
+                self._last_frame = frame
+                head = None
+                continue
             keep = self._pace(period)
             self.frames_seen += 1
             last = self.frames_total is not None and self.frames_seen >= self.frames_total
@@ -1032,6 +1071,7 @@ class EdgeNode(Node):
             "frames_dropped": self.frames_dropped,
             # Dropped by a live source while the edge was busy (a camera does not wait).
             "frames_dropped_source": self.source.frames_dropped if self.live else 0,
+            "frames_resumed": self.frames_resumed,
             "frames_integrated": st.frames_integrated,
             "frames_skipped": st.frames_skipped,
             # The edge cache (delta updates): H = hits / accesses over the blocks of closed fragments.

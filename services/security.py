@@ -202,6 +202,9 @@ def access_control(
                 _rule(f"{e}-put-in", "ingress", ["put"], [f"{P}/edge/{e}/**", f"{P}/telemetry/{e}"]),
                 _rule(f"{e}-sub-in", "ingress", ["declare_subscriber"], edge_reads(e)),
                 _rule(f"{e}-put-out", "egress", ["put"], edge_reads(e)),
+                # How far its stream is stored, asked of the cloud when it starts.
+                _rule(f"{e}-head-query-in", "ingress", ["query"], [f"{P}/edge/{e}/stream"]),
+                _rule(f"{e}-head-reply-out", "egress", ["reply"], [f"{P}/edge/{e}/stream"]),
             ],
         )
     s = scheduler
@@ -216,7 +219,7 @@ def access_control(
         ],
     )
     c = cloud
-    served = [f"{P}/mesh", f"{P}/control/{c}/*"]
+    served = [f"{P}/mesh", f"{P}/control/{c}/*", f"{P}/edge/*/stream"]
     grant(
         c,
         [

@@ -227,3 +227,28 @@ def test_router_down_30s_edges_buffer_then_everyone_reconnects(bench: Bench, pla
     assert all(st[e].stats["frames_done"] == FRAMES // 2 for e in bench.edges)  # kept tracking
     assert all(st[e].stats["fragments_unacked"] == 0 for e in bench.edges)
     assert all(st[e].stats["replay_kept"] == 0 for e in bench.edges)
+
+
+def test_edge_killed_and_restarted_resumes_where_the_store_ends(bench: Bench) -> None:
+    """SIGKILL an edge mid-stream and start it again: it asks the cloud how far its stream is
+    stored and goes on after that fragment's last frame, instead of making the stream again from
+    frame 0 (cut differently, under the same numbers). Every frame once, nothing superseded."""
+    bench.settings.scheduler.fixed_placement = "local"  # fragments of the edge's own
+    bench.start()
+    bench.wait(
+        lambda st: "edge0" in st and st["edge0"].stats.get("fragments_acked", 0) >= 2,
+        120,
+        "2 fragments acked",
+    )
+    bench.cluster.kill("edge0")
+    bench.cluster.restart("edge0")
+    final = bench.wait_finished()
+    st = bench.statuses()
+    e0 = st["edge0"].stats
+    assert e0["frames_resumed"] >= 10 and e0["frames_resumed"] + e0["frames_done"] == FRAMES // 2, e0
+    log = (bench.cluster.work_dir / "logs" / "edge0.log").read_text()
+    assert "resuming after frame" in log
+    # The restarted edge's fragments carry on the stored numbering: nothing stored twice.
+    assert final.stats["fragments_stored"] == final.stats["fragments_fused"], final.stats
+    ts = np.loadtxt(bench.settings.cloud.output_dir / "trajectory.txt")[:, 0]
+    assert len(ts) == FRAMES and len(np.unique(ts)) == FRAMES  # every frame, none twice

@@ -43,6 +43,7 @@ from proto import (
     OffloadProgress,
     ProtoError,
     SchemaMismatch,
+    StreamHead,
     Telemetry,
     VersionMismatch,
     decode,
@@ -63,6 +64,7 @@ TYPES: tuple[type[Message], ...] = (
     OffloadEnd,
     OffloadDone,
     OffloadProgress,
+    StreamHead,
 )
 #: Hypothesis examples per property (and per type, but for the envelope property).
 EXAMPLES = {"round_trip": 100, "bytes": 250, "fields": 300, "envelope": 600}
@@ -269,6 +271,18 @@ offload_progress = st.builds(
     T_edge_cam_last=poses,
 )
 
+stream_heads = st.one_of(
+    st.builds(StreamHead, edge_id=ids, next_seq=st.just(0)),
+    st.builds(
+        StreamHead,
+        edge_id=ids,
+        next_seq=st.integers(1, 10**6),
+        last_frame_index=nonneg,
+        T_edge_cam_last=poses,
+        final=st.booleans(),
+    ),
+)
+
 MESSAGES: dict[type[Message], st.SearchStrategy[Message]] = {
     Fragment: fragments(),
     FramePacket: frame_packets(),
@@ -281,6 +295,7 @@ MESSAGES: dict[type[Message], st.SearchStrategy[Message]] = {
     OffloadEnd: offload_ends,
     OffloadDone: offload_dones,
     OffloadProgress: offload_progress,
+    StreamHead: stream_heads,
 }
 assert set(MESSAGES) == set(TYPES)
 
@@ -375,6 +390,15 @@ def random_message(cls: type[Message], rng: np.random.Generator) -> Message:
             fragment_seq=int(rng.integers(0, 10**6)),
             packets_before=int(rng.integers(0, 10**6)),
             T_edge_cam_last=_rng_pose(rng),
+        )
+    if cls is StreamHead:
+        n = int(rng.integers(0, 10**6))
+        return StreamHead(
+            edge_id=_rng_id(rng),
+            next_seq=n,
+            last_frame_index=int(rng.integers(0, 10**6)) if n else None,
+            T_edge_cam_last=_rng_pose(rng) if n else None,
+            final=bool(n) and bool(rng.integers(0, 2)),
         )
     if cls is Telemetry:
         return Telemetry(

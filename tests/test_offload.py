@@ -99,6 +99,9 @@ class FakeSession:
     def liveliness(self) -> _Liveliness:
         return _Liveliness(self.bus)
 
+    def get(self, _key: str, **_kw: Any) -> list:
+        return []  # no queryable here (the cloud's stream head): the edge starts from frame 0
+
     @property
     def info(self) -> _Info:
         return _Info(self.bus)

@@ -227,9 +227,19 @@ def all_messages() -> list[proto.Message]:
             next_fragment_seq=9,
             frames_processed=40,
             frames_lost=0,
+            packets_processed=40,
             T_edge_cam_last=np.eye(4),
         ),
+        proto.StreamHead(edge_id="edge-1", next_seq=0),
+        proto.StreamHead(
+            edge_id="edge-1", next_seq=7, last_frame_index=139, T_edge_cam_last=np.eye(4), final=True
+        ),
     ]
+
+
+def test_a_stored_stream_head_names_its_last_frame() -> None:
+    with pytest.raises(ValidationError, match="last_frame_index and T_edge_cam_last"):
+        proto.StreamHead(edge_id="edge-1", next_seq=3)
 
 
 def unpack_raw(data: bytes) -> dict:

@@ -31,7 +31,7 @@ SITE = "local"
 HEALTHY_TIMEOUT_S = 300.0
 RUN_TIMEOUT_S = 600.0
 FSCORE_MIN = 0.8
-TRAJECTORY_COVERAGE_MIN = 0.8
+TRAJECTORY_COVERAGE_MIN = 0.95
 
 
 def _cloud(bench: Bench) -> dict[str, Any] | None:
@@ -85,8 +85,9 @@ def test_nodes_visible_through_zenoh_cli(bench: Bench) -> None:
 
 def test_edge_restart_loses_no_acknowledged_fragment(bench: Bench) -> None:
     """Stop edge1 mid-stream (a third of its frames done), start it again: the cloud's store
-    only grows, the replayed fragments are acknowledged as duplicates, and the edge ends with
-    nothing unacknowledged."""
+    only grows, the restarted edge goes on after the last fragment the cloud stored (it asks,
+    docs/COMPOSE.md) instead of making its stream again, and it ends with nothing
+    unacknowledged."""
 
     def edge1_a_third_in() -> dict[str, Any] | None:
         st = bench.status("edge1")
@@ -109,12 +110,13 @@ def test_edge_restart_loses_no_acknowledged_fragment(bench: Bench) -> None:
         done = st["state"] == "done" and st["stats"]["fragments_unacked"] == 0
         return st if done else None
 
-    bench.wait_for("edge1 done after restart", edge1_done_again, RUN_TIMEOUT_S)
+    again = bench.wait_for("edge1 done after restart", edge1_done_again, RUN_TIMEOUT_S)
     after = bench.wait_for("cloud status", lambda: _cloud(bench), 60)
     assert after["fragments_stored"] >= before["fragments_stored"], (before, after)
+    print(f"edge1 restarted: {again['stats']['frames_resumed']} frames already stored, skipped")
     if before["edges"].get("edge1", {}).get("fragments"):
-        # The cloud held some of edge1's fragments: the replay re-sent them, acked as duplicates.
-        assert after["fragments_duplicate"] > before["fragments_duplicate"], (before, after)
+        # The cloud held some of edge1's fragments: the edge resumed after them.
+        assert again["stats"]["frames_resumed"] > 0, (before["edges"]["edge1"], again["stats"])
 
 
 def _finished(bench: Bench) -> dict[str, Any] | None:
@@ -176,10 +178,10 @@ def test_mesh_fscore_against_ground_truth(bench: Bench, tmp_path: Path) -> None:
         f"ATE {acc['ate_rmse_m'] * 100:.1f} cm over {acc['trajectory_frames']} frames"
     )
     assert acc["reference_kind"] == "gt_mesh"
-    # Every frame of both streams should be in the cloud's trajectory, but an edge stopped
-    # mid-stream closes its stream short and its replay cannot reopen it: 5 and 12 of 240
-    # frames were lost so. The bound catches a lost stream; make it 1.0 once that is fixed
-    # (docs/COMPOSE.md, "Known issue").
+    # Every frame of both streams, once. The restarted edge resumes where the store ends (240
+    # of 240 frames once it did; 235 and 228 when it made its stream again from frame 0); a
+    # fragment relayed by a peer past a hole in the stored run can still be made again
+    # (docs/COMPOSE.md, "Known issues"), hence a bound a little under 1.
     coverage = acc["trajectory_frames"] / acc["groundtruth_frames"]
-    assert coverage >= TRAJECTORY_COVERAGE_MIN, acc
+    assert TRAJECTORY_COVERAGE_MIN <= coverage <= 1.0, acc
     assert acc["fscore"] >= FSCORE_MIN, acc
