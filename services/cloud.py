@@ -236,17 +236,16 @@ class CloudNode(Node):
         may still have frames here, and the fragments they close must be in the answer (else
         the edge would make them again, cut otherwise). Then that session is dropped."""
         try:
-            edge_id_from_key(str(query.key_expr))
+            edge_id = edge_id_from_key(str(query.key_expr))
         except ProtoError as e:
             self.log.warning("refused stream query on %s: %s", query.key_expr, e)
             return
         try:
             self.frames_inbox.put(query, timeout=1.0)
         except queue.Full:  # the worker is far behind: what is stored now
-            self._answer_stream_query(query)
+            self._answer_stream_query(query, edge_id)
 
-    def _answer_stream_query(self, query: zenoh.Query) -> None:
-        edge_id = edge_id_from_key(str(query.key_expr))
+    def _answer_stream_query(self, query: zenoh.Query, edge_id: str) -> None:
         try:
             query.reply(self.keys.stream_head(edge_id), encode(self.stream_head(edge_id), limits=self.limits))
         finally:
@@ -345,7 +344,7 @@ class CloudNode(Node):
                 if self.workers.sessions.pop(edge_id, None) is not None:
                     self.log.info("%s started again: its open offload session dropped", edge_id)
                 try:
-                    self._answer_stream_query(msg)
+                    self._answer_stream_query(msg, edge_id)
                 except zenoh.ZError as e:
                     self.log.warning("stream head for %s not sent: %s", edge_id, e)
                 continue

@@ -280,8 +280,8 @@ class EdgeNode(Node):
         self.placement = "local"
         self.decision_seq = -1
         self.decisions_received = 0
-        self._first_decision = threading.Event()
         self.last_decision_unix_s: float | None = None
+        self._first_decision = threading.Event()
         self.fallbacks = 0
         # None: not known ahead (a live stream).
         self.frames_total: int | None = 0 if es.serve_only else (None if self.live else len(self.source))
@@ -572,6 +572,12 @@ class EdgeNode(Node):
         except AttributeError:  # a stand-in session (tests)
             return False
 
+    def _target_gone(self) -> str | None:
+        """Why the offload target can no longer be reached (None: it can)."""
+        if self._target_lost.is_set():
+            return "lost its liveliness"
+        return "out of reach (router lost)" if self._cut_off() else None
+
     def _wanted_mode(self) -> str:
         if not self.settings.edge.follow_scheduler or self._cut_off():
             return "local"
@@ -654,8 +660,8 @@ class EdgeNode(Node):
         # stream hanging; a target that already closed the session answers a duplicate with
         # the same reply (or as an unknown session, which is ignored here).
         while not self._done.wait(0.1):
-            if self._target_lost.is_set() or self._cut_off():
-                why = "lost its liveliness" if self._target_lost.is_set() else "out of reach (router lost)"
+            why = self._target_gone()
+            if why is not None:
                 self._fall_back(f"{self.mode} {why} while closing session {end.session}")
                 return
             if time.time() >= deadline or self.stop.is_set():
@@ -982,12 +988,10 @@ class EdgeNode(Node):
                 self._telemetry()  # a first measurement for the scheduler, before the periodic one
                 if self.frames_done == 2 and self.settings.edge.follow_scheduler:
                     self._first_decision.wait(FIRST_DECISION_WAIT_S)
-            cut = self.mode != "local" and not self._target_lost.is_set() and self._cut_off()
-            if cut or (self.mode != "local" and self._target_lost.is_set()):
+            why = self._target_gone() if self.mode != "local" else None
+            if why is not None:
                 t0 = time.time()
-                self._fall_back(
-                    f"{self.mode} {'out of reach (router lost)' if cut else 'lost its liveliness'}"
-                )
+                self._fall_back(f"{self.mode} {why}")
                 self._pace_offset_s += time.time() - t0
             # The stream's last frame is fused here, so that its final fragment is ours.
             want = "local" if last else self._wanted_mode()
