@@ -209,8 +209,9 @@ class FrameToFrameTracker:
         self._method = _METHODS[self.params.method]
         self._prev: _Keyframe | None = None
         self._keyframe: _Keyframe | None = None
-        self._velocity = np.eye(4)  # T_prev_cur of the last good step
+        self._velocity = np.eye(4)  # T_prev_cur of one camera frame, from the last good step
         self._lost_streak = 0
+        self._prev_index: int | None = None  # the source frame index of the reference, if known
         self.frames = 0
         self.lost = 0
         self.recovered = 0
@@ -234,13 +235,17 @@ class FrameToFrameTracker:
             self._K = _o3c.Tensor(self._K_track, device=_CPU)
         return downscale_rgbd(color, depth_m, self._scale)
 
-    def reset(self, color: np.ndarray, depth_m: np.ndarray, T_world_cam: np.ndarray) -> None:
-        """Continue a track from this frame at this pose (after another node tracked meanwhile)."""
+    def reset(
+        self, color: np.ndarray, depth_m: np.ndarray, T_world_cam: np.ndarray, index: int | None = None
+    ) -> None:
+        """Continue a track from this frame (source index ``index``, if known) at this pose
+        (after another node tracked meanwhile)."""
         color, depth_m = self._prepare(color, depth_m)
         ref = _Keyframe(to_rgbd_image(color, depth_m), np.asarray(T_world_cam, np.float64), color, depth_m)
         self._prev = self._keyframe = ref
         self._velocity = np.eye(4)
         self._lost_streak = 0
+        self._prev_index = index
         self._fitness_ref = None
         self.frames = max(self.frames, 1)
         self._force_seed = True  # no velocity to predict from: seed the next step from features
@@ -296,19 +301,34 @@ class FrameToFrameTracker:
                     T_step, fitness, rmse, seeded = T2, f2, r2, True
         return T_step, fitness, rmse, seeded
 
-    def track(self, color: np.ndarray, depth_m: np.ndarray) -> TrackResult:
-        """Estimate ``T_world_cam`` for the next frame (full-resolution images in, see ``scale``)."""
+    def _steps(self, index: int | None) -> int:
+        """Camera frames from the reference to this one: the constant-velocity model's steps.
+
+        By source frame index when both are known, so that frames the edge dropped (it fell
+        behind a real-time camera) count, like frames lost since the reference; else one per
+        call. Counting calls made every prediction after an irregular gap wrong by the frames
+        skipped: the synthetic room, 240 frames, every 1 to 20th kept, ATE 8 to 15 cm (every 8th
+        kept: 0.2 cm).
+        """
+        if index is not None and self._prev_index is not None and index > self._prev_index:
+            return int(index - self._prev_index)
+        return self._lost_streak + 1
+
+    def track(self, color: np.ndarray, depth_m: np.ndarray, index: int | None = None) -> TrackResult:
+        """Estimate ``T_world_cam`` for the next frame (full-resolution images in, see ``scale``;
+        ``index``: its source frame index, which times the motion model across dropped frames)."""
         color, depth_m = self._prepare(color, depth_m)
         rgbd = to_rgbd_image(color, depth_m)
         self.frames += 1
         if self._prev is None:
             T = np.eye(4)
             self._prev = self._keyframe = _Keyframe(rgbd, T, color, depth_m)
+            self._prev_index = index
             return TrackResult(T, True, 1.0, 0.0, keyframe=True)
 
         cur = _Keyframe(rgbd, np.eye(4), color, depth_m)
-        # Frames lost since the reference count as steps of the constant-velocity model.
-        T_guess = np.linalg.matrix_power(self._velocity, self._lost_streak + 1)
+        steps = self._steps(index)
+        T_guess = np.linalg.matrix_power(self._velocity, steps)
         T_pred = self._prev.T_world_cam @ T_guess
         # No velocity yet on the second frame: seed it from features.
         force = self.frames == 2 or self._force_seed
@@ -322,7 +342,7 @@ class FrameToFrameTracker:
         T_step, fitness, rmse, seeded = self._best(cur, ref, T_guess, force_seed=force)
         if ref is not self._prev and not self._plausible(T_step, fitness):
             ref = self._prev
-            T_guess = np.linalg.matrix_power(self._velocity, self._lost_streak + 1)
+            T_guess = np.linalg.matrix_power(self._velocity, steps)
             T_step, fitness, rmse, seeded = self._best(cur, ref, T_guess, force_seed=False)
         self.seeded += int(seeded)
         recovered = False
@@ -334,10 +354,9 @@ class FrameToFrameTracker:
             T_kf_guess = np.linalg.inv(kf.T_world_cam) @ T_pred
             T_kf_cur, fitness, rmse, _ = self._best(cur, kf, T_kf_guess, force_seed=True)
             T_corr = np.linalg.inv(T_kf_guess) @ T_kf_cur
-            lost_steps = self._lost_streak + 1
             ok = self._plausible(T_kf_cur, fitness) or (
                 fitness >= self.params.min_fitness
-                and np.linalg.norm(T_corr[:3, 3]) <= self.params.max_translation_m * lost_steps
+                and np.linalg.norm(T_corr[:3, 3]) <= self.params.max_translation_m * steps
             )
             if ok:
                 T = kf.T_world_cam @ T_kf_cur
@@ -352,9 +371,10 @@ class FrameToFrameTracker:
         self._fitness_ref = fitness if self._fitness_ref is None else 0.8 * self._fitness_ref + 0.2 * fitness
         cur.T_world_cam = T
         T_prev_cur = np.linalg.inv(self._prev.T_world_cam) @ T
-        self._velocity = _root(T_prev_cur, self._lost_streak + 1)
+        self._velocity = _root(T_prev_cur, steps)
         self._lost_streak = 0
         self._prev = cur
+        self._prev_index = index
         T_kf = np.linalg.inv(self._keyframe.T_world_cam) @ T
         is_kf = (
             np.linalg.norm(T_kf[:3, 3]) >= self.params.keyframe_translation_m

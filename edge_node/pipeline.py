@@ -271,7 +271,7 @@ class EdgePipeline:
 
     def _track_and_fuse(self, frame: RGBDFrame, out: list[Fragment]) -> None:
         t_track = time.perf_counter()  # closing a fragment is counted as "pack", not here
-        res = self.tracker.track(frame.color, frame.depth_m)
+        res = self.tracker.track(frame.color, frame.depth_m, frame.index)
         t1 = time.perf_counter()
         self.stats.add_stage("track", (t1 - t_track) * 1e3)
         T_edge_cam = res.T_world_cam

@@ -201,3 +201,28 @@ def test_fragments_closed_in_the_background_come_out_in_order_and_are_timed(room
     frames = np.concatenate([f.frame_indices for f in [*out, last]])
     np.testing.assert_array_equal(frames, np.arange(24))
     assert all(f.block_keys.shape[0] > 0 for f in [*out, last])
+
+
+@pytest.mark.parametrize("timed", [True, False])
+def test_motion_model_counts_the_frames_dropped_between_tracked_ones(
+    room: SyntheticSource, timed: bool
+) -> None:
+    """A real-time edge that falls behind drops frames at irregular gaps: the constant-velocity
+    prediction must span the camera frames between two tracked ones, not one call. Run without
+    the indices (``timed`` False: one step per call, as before) the same frames end far off."""
+    K = room.intrinsics.matrix()
+    tracker = FrameToFrameTracker(K, TrackingParams())
+    gaps = [1, 1, 1, 9, 1, 1, 12, 1, 2, 10, 1, 1, 14, 1, 1, 8, 1]  # 2 cm, 1.3 degrees a frame
+    kept = np.cumsum([0, *gaps])
+    T0 = room.frame(0).T_world_cam_gt
+    errs = []
+    for i in kept:
+        f = room.frame(int(i))
+        r = tracker.track(f.color, f.depth_m, f.index if timed else None)
+        errs.append(np.linalg.norm(_rel(_rel(T0, f.T_world_cam_gt), r.T_world_cam)[:3, 3]))
+    # Measured over these 18 frames (1.3 m of travel): 2.0 cm at most, none lost; without the
+    # indices 32 cm and one lost (a guess 10 frames short converges to a wrong minimum).
+    if timed:
+        assert max(errs) < 0.05 and tracker.lost == 0
+    else:
+        assert max(errs) > 0.10
