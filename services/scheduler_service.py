@@ -146,9 +146,13 @@ class SchedulerNode(Node):
     @staticmethod
     def _peer_obs(tel: Telemetry, prof: DeviceProfile) -> TargetObservation:
         """An edge as a peer target: its capacity is its measured frame rate less its own camera's
-        while it still fuses its own frames locally."""
+        while it has frames left, whatever its placement now: a peer that takes another edge's
+        frames fuses its own frames itself (``policy._no_offload_chains``). Counting the camera
+        only while it fused locally offered an edge that offloaded because it could not keep up
+        as a peer, and the assignment then made it fuse its own frames and two others' (4 edges
+        on this host: one of them served two while its own camera dropped 216 of 240 frames)."""
         frame_s = tel.exec_ms.get("frame", 0.0) / 1e3 or _prior_frame_s(prof)
-        own_busy = (tel.frames_left or 0) > 0 and tel.placement == "local"
+        own_busy = tel.frames_left != 0  # None: a live camera, which has no last frame
         return TargetObservation(
             target_id=tel.node_id,
             kind="peer",

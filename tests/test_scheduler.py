@@ -1027,3 +1027,39 @@ def test_eight_overloaded_edges_sharing_a_small_cloud_and_peers_do_not_flap() ->
             placement[e] = d.placement
         t = round(t + 0.5, 6)
     assert changes <= 16, changes  # the policy before smoothing and back-off: 843
+
+
+def test_a_camera_edge_offers_as_a_peer_only_what_its_own_camera_leaves() -> None:
+    """A peer that serves fuses its own frames itself, so its own camera's rate is counted
+    against its capacity whatever its placement now (offloading too), and a live camera's
+    always; an idle peer (no frames left) offers all of it."""
+    from proto import Telemetry
+    from scheduler.profiles import load_profile
+    from services.scheduler_service import SchedulerNode
+
+    prof = load_profile("laptop-cpu")
+
+    def tel(placement: str, frames_left: int | None, frame_ms: float) -> Telemetry:
+        return Telemetry(
+            node_id="e1",
+            role="edge",
+            profile="laptop-cpu",
+            unix_s=100.0,
+            cpu_load=0.5,
+            queue_depth=0,
+            frames_behind=0,
+            exec_ms={"frame": frame_ms},
+            link_rate_bps=10e6,
+            bytes_sent=0,
+            frames_done=2,
+            fps_target=30.0,
+            frames_left=frames_left,
+            placement=placement,
+        )
+
+    slow = SchedulerNode._peer_obs(tel("cloud", 100, 244.0), prof)  # offloads: cannot keep up
+    assert slow.spare_fps == 0.0
+    fast = SchedulerNode._peer_obs(tel("cloud", 100, 10.0), prof)
+    assert fast.spare_fps == pytest.approx(100.0 - 30.0)
+    assert SchedulerNode._peer_obs(tel("local", None, 10.0), prof).spare_fps == pytest.approx(70.0)
+    assert SchedulerNode._peer_obs(tel("local", 0, 10.0), prof).spare_fps == pytest.approx(100.0)
