@@ -388,12 +388,20 @@ class EdgePipeline:
             raise RuntimeError("cannot renumber while a fragment is open")
         self._next_seq = int(seq)
 
-    def resume(self, color: np.ndarray, depth_m: np.ndarray, T_edge_cam: np.ndarray, next_seq: int) -> None:
-        """Carry on a stream another node processed meanwhile: track from this frame at this pose,
-        number the next fragment ``next_seq``. Nothing is fused from the reference frame."""
+    def resume(
+        self,
+        color: np.ndarray,
+        depth_m: np.ndarray,
+        T_edge_cam: np.ndarray,
+        next_seq: int,
+        index: int | None = None,
+    ) -> None:
+        """Carry on a stream another node processed meanwhile: track from this frame (source
+        index ``index``, if known) at this pose, number the next fragment ``next_seq``. Nothing is
+        fused from the reference frame."""
         if self._open is not None:
             raise RuntimeError("flush the open fragment before resuming elsewhere")
-        self.tracker.reset(color, depth_m, T_edge_cam)
+        self.tracker.reset(color, depth_m, T_edge_cam, index)
         self.T_edge_cam_last = np.asarray(T_edge_cam, np.float64).copy()
         self._next_seq = int(next_seq)
 

@@ -48,7 +48,6 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-import cv2
 import numpy as np
 import zenoh
 
@@ -90,6 +89,10 @@ LIVE_STOP_DRAIN_S = 5.0
 FIRST_DECISION_WAIT_S = 0.2
 # How often an offload session's end is re-sent while the target has not answered.
 END_RESEND_S = 3.0
+# A measured link rate this many times above or below the one last reported is a step (a link
+# falling from 100 to 2 Mbit/s): it is reported before the next frame, not at the next periodic
+# telemetry (the scheduler takes a step of its own ``step_ratio``, 3 by default, at once).
+LINK_STEP_RATIO = 3.0
 
 
 class LinkError(ValueError):
@@ -276,6 +279,9 @@ class EdgeNode(Node):
         )
         self.lan_rate_bps: float | None = None
         self._lan_samples: list[float] = []
+        # The rates the last telemetry carried, and whether a measured one has stepped since.
+        self._told_rates: tuple[float | None, float | None] = (None, None)
+        self._link_stepped = False
         self.throttle = CpuThrottle(es.cpu_share)
         self.placement = "local"
         self.decision_seq = -1
@@ -363,7 +369,14 @@ class EdgeNode(Node):
         shaper = self.lan_shaper if lan else self.shaper
         t0 = time.perf_counter()
         if shaper is not None:
+            before_bps = shaper.bucket.rate_bps
             shaper.take(len(payload))
+            if shaper.bucket.rate_bps != before_bps:  # a scheduled step of the emulated link
+                self.log.info(
+                    "emulated %s rate now %.3g Mbit/s",
+                    "local network" if lan else "uplink",
+                    shaper.bucket.rate_bps / 1e6,
+                )
         self.session.put(key, payload, congestion_control=BLOCK)
         dt = time.perf_counter() - t0
         self.bytes_sent += len(payload)
@@ -374,10 +387,13 @@ class EdgeNode(Node):
             with self._lock:
                 if lan:
                     self._lan_samples = [*self._lan_samples[-4:], rate]
-                    self.lan_rate_bps = float(np.median(self._lan_samples))
+                    self.lan_rate_bps = est = float(np.median(self._lan_samples))
                 else:
                     self._rate_samples = [*self._rate_samples[-4:], rate]
-                    self.link_rate_bps = float(np.median(self._rate_samples))
+                    self.link_rate_bps = est = float(np.median(self._rate_samples))
+                told = self._told_rates[1 if lan else 0]
+                if told and not 1.0 / LINK_STEP_RATIO < est / told < LINK_STEP_RATIO:
+                    self._link_stepped = True
         return dt
 
     def _probe_links(self) -> None:
@@ -695,7 +711,9 @@ class EdgeNode(Node):
             return
         self.fragments_remote += next_seq - self.pipeline.next_seq
         if not end_of_stream and self._last_frame is not None:
-            self.pipeline.resume(self._last_frame.color, self._last_frame.depth_m, T, next_seq)
+            self.pipeline.resume(
+                self._last_frame.color, self._last_frame.depth_m, T, next_seq, self._last_frame.index
+            )
         else:
             self.pipeline.next_seq = next_seq
         self.log.info("%s closed session %d (fragments from %d)", self.mode, self.offload_session, next_seq)
@@ -762,12 +780,12 @@ class EdgeNode(Node):
             start_frame = self._decode_kept(ref_pkt) if ref_pkt is not None else None
             if start_frame is None:
                 raise RuntimeError(f"offload session {session}: the frame to resume from is not kept")
-            self.pipeline.resume(start_frame.color, start_frame.depth_m, T, next_seq)
+            self.pipeline.resume(start_frame.color, start_frame.depth_m, T, next_seq, start_frame.index)
         else:
             before, remote = 0, 0
             frame, T, next_seq = ref
             if frame is not None:
-                self.pipeline.resume(frame.color, frame.depth_m, T, next_seq)
+                self.pipeline.resume(frame.color, frame.depth_m, T, next_seq, frame.index)
             else:
                 self.pipeline.next_seq = next_seq  # the session began the stream
         self.fragments_remote += remote
@@ -820,6 +838,7 @@ class EdgeNode(Node):
         # Kept (unsealed) until a durable fragment covers it, to re-process if the target dies.
         self.replay.add(self._offload_seq, self._frames_key(), payload, time.time())
         t_tx_ms = self._put_frame(payload) * 1e3
+        self.offload_frame_bytes = float(len(payload))  # measured on the wire, not estimated
         self._offload_seq += 1
         self.frames_offloaded += 1
         if self.mode != "cloud":
@@ -842,18 +861,13 @@ class EdgeNode(Node):
         self.frame_latency_ms.append((time.perf_counter() - t0) * 1e3)
 
     def _measure_offload_size(self, frame: Any) -> None:
-        """What offloading this frame would cost on the wire (JPEG colour + 16-bit PNG depth)."""
+        """What offloading this frame would cost on the wire: its packet, encoded as sent."""
         t0 = time.perf_counter()
-        ok1, jpg = cv2.imencode(
-            ".jpg", cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90]
-        )
-        depth_mm = np.clip(frame.depth_m * 1000.0, 0, 65535).astype(np.uint16)
-        ok2, png = cv2.imencode(".png", depth_mm)
-        if ok1 and ok2:
-            self.offload_frame_bytes = float(len(jpg) + len(png))
-            if self.offload_encode_ms is None:
-                # The encoding cost as this (possibly throttled) device would see it.
-                self.offload_encode_ms = (time.perf_counter() - t0) * 1e3 / self.throttle.share
+        pkt = encode_frame(frame, self.node_id, 0)
+        self.offload_frame_bytes = float(len(encode(pkt, limits=self.limits)))
+        if self.offload_encode_ms is None:
+            # The encoding cost as this (possibly throttled) device would see it.
+            self.offload_encode_ms = (time.perf_counter() - t0) * 1e3 / self.throttle.share
 
     def _resend_due(self) -> None:
         now = time.time()
@@ -869,10 +883,12 @@ class EdgeNode(Node):
                 self._restart_ack_timer(box, seq, self._put(key, payload))
 
     def _check_scheduler(self) -> None:
-        """No decision for ``decision_timeout_s``: the scheduler is gone, fuse locally."""
+        """No decision for ``decision_timeout_s``: the scheduler is gone, fuse locally. Not once
+        the stream has ended: the scheduler forgets a camera with no frames left."""
         last = self.last_decision_unix_s
         timeout = self.settings.edge.decision_timeout_s
-        if self.placement != "local" and last is not None and time.time() - last > timeout:
+        ended = self.t_run_end is not None
+        if self.placement != "local" and not ended and last is not None and time.time() - last > timeout:
             self.log.warning("no decision for %.0f s: scheduler silent, falling back to local", timeout)
             self.placement = "local"
             self.fallbacks += 1
@@ -921,6 +937,9 @@ class EdgeNode(Node):
             frames_left=None if self.frames_total is None else max(0, self.frames_total - self.frames_seen),
             lan_rate_bps=self.lan_rate_bps,
         )
+        with self._lock:
+            self._told_rates = (self.link_rate_bps, self.lan_rate_bps)
+            self._link_stepped = False
         self.publish_telemetry(tel)
 
     # -- main --------------------------------------------------------------------------------
@@ -971,7 +990,9 @@ class EdgeNode(Node):
                 if head.final or frame.index < head.last_frame_index:
                     continue
                 assert head.T_edge_cam_last is not None
-                self.pipeline.resume(frame.color, frame.depth_m, head.T_edge_cam_last, head.next_seq)
+                self.pipeline.resume(
+                    frame.color, frame.depth_m, head.T_edge_cam_last, head.next_seq, frame.index
+                )
                 self._last_frame = frame
                 head = None
                 continue
@@ -1003,6 +1024,8 @@ class EdgeNode(Node):
                 self._local(frame)
             self._last_frame = frame
             self.frames_done += 1
+            if self._link_stepped:  # the link's rate stepped: the scheduler hears it now
+                self._telemetry()
         # A live stream ends when it is stopped; a recording stopped short is left open.
         stopped_early = (
             self.stop.is_set() and self.frames_total is not None and self.frames_seen < self.frames_total

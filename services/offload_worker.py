@@ -137,7 +137,9 @@ class OffloadWorkers:
             w = self.sessions[edge_id] = OffloadSession(pkt.session, pipeline)
             pipeline.next_seq = pkt.fragment_seq_start or 0
             if pkt.T_edge_cam_ref is not None:
-                pipeline.resume(frame.color, frame.depth_m, pkt.T_edge_cam_ref, pipeline.next_seq)
+                pipeline.resume(
+                    frame.color, frame.depth_m, pkt.T_edge_cam_ref, pipeline.next_seq, frame.index
+                )
                 return None
         elif w is None or w.session != pkt.session:
             # Its start (the reference frame, or the first frame's fragment number) never came:

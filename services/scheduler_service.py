@@ -106,6 +106,9 @@ class SchedulerNode(Node):
                         # Nothing left to place (an idle peer, a finished camera): a target only.
                         self.policy.remove_edge(tel.node_id)
                     else:
+                        held = self.policy.edges.get(tel.node_id)
+                        if held is not None and self._link_stepped(held, tel):
+                            self._decide_now.set()  # a link step is acted on now, not next round
                         self.policy.update_edge(self._edge_obs(tel, prof))
                     if self.settings.scheduler.peers:
                         self.policy.update_target(self._peer_obs(tel, prof))
@@ -113,6 +116,13 @@ class SchedulerNode(Node):
                     self.policy.update_target(self._cloud_obs(tel, prof))
         except ValueError as e:
             self.log.warning("telemetry from %s not usable: %s", tel.node_id, e)
+
+    def _link_stepped(self, held: EdgeObservation, tel: Telemetry) -> bool:
+        """The edge's measured uplink or local-network rate moved by the policy's step ratio
+        or more against the one held (which the policy then takes at once, unsmoothed)."""
+        r = self.policy.step_ratio
+        pairs = ((held.link_rate_bps, tel.link_rate_bps), (held.lan_rate_bps, tel.lan_rate_bps))
+        return any(old and new and not 1.0 / r < new / old < r for old, new in pairs)
 
     @staticmethod
     def _edge_obs(tel: Telemetry, prof: DeviceProfile) -> EdgeObservation:

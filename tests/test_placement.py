@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -252,33 +253,67 @@ def test_realtime_edge_drops_frames_when_behind(tmp_path: Path) -> None:
     assert node.stats()["frames_dropped"] == 0  # counted by the main loop, not by _pace
 
 
-def test_edge_measures_both_links_before_its_first_telemetry(tmp_path: Path) -> None:
-    """With the local network emulated apart, the start-up probes time the uplink as well: the
-    scheduler's first decision must not rest on a default uplink rate."""
+class _PutRecorder:
+    """A Zenoh session stand-in that records the key and size of every put."""
+
+    def __init__(self) -> None:
+        self.puts: list[tuple[str, int]] = []
+
+    def put(self, key: str, payload: bytes, **_kw: object) -> None:
+        self.puts.append((key, len(payload)))
+
+
+def _offline_edge(tmp_path: Path, **edge: Any) -> Any:
+    """An EdgeNode on a 2-frame scene with ``edge`` settings and a recording session."""
     from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
     from edge_node.sources.tum import write_tum_folder
-    from services.edge import PROBE_BYTES, EdgeNode
+    from services.edge import EdgeNode
 
     cfg = SyntheticConfig.from_preset("room", frames=2, laps=0.05, width=80, height=60, fps_hz=10.0)
     write_tum_folder(tmp_path / "scene", SyntheticSource(cfg), fps_hz=10.0)
     s = Settings()
     s.edge.dataset = str(tmp_path / "scene")
     s.edge.spill_dir = tmp_path / "spill"
-    s.edge.link_rate_limit_bps = 2e6
-    s.edge.lan_rate_limit_bps = 100e6
-
-    class _Session:
-        def __init__(self) -> None:
-            self.puts: list[tuple[str, int]] = []
-
-        def put(self, key: str, payload: bytes, **_kw: object) -> None:
-            self.puts.append((key, len(payload)))
-
+    for k, v in edge.items():
+        setattr(s.edge, k, v)
     node = EdgeNode(s)
-    node.session = _Session()  # type: ignore[assignment]
+    node.session = _PutRecorder()
+    return node
+
+
+def test_edge_measures_both_links_before_its_first_telemetry(tmp_path: Path) -> None:
+    """With the local network emulated apart, the start-up probes time the uplink as well: the
+    scheduler's first decision must not rest on a default uplink rate."""
+    from services.edge import PROBE_BYTES
+
+    node = _offline_edge(tmp_path, link_rate_limit_bps=2e6, lan_rate_limit_bps=100e6)
     assert node.link_rate_bps is None and node.lan_rate_bps is None
     node._probe_links()
     assert node.session.puts == [(node.keys.peer_probe(node.node_id), PROBE_BYTES)] * 2
     assert node.link_rate_bps is not None and 0.8 * 2e6 < node.link_rate_bps < 1.3 * 2e6
     assert node.lan_rate_bps is not None and node.lan_rate_bps > 20e6
     assert node.bytes_sent == 2 * PROBE_BYTES
+
+
+def test_a_stepped_link_rate_is_reported_before_the_next_frame(tmp_path: Path) -> None:
+    """A measured rate 3x or more off the one last reported flags a step (the frame loop then
+    sends telemetry at once); the telemetry clears it; a smaller change is left to the
+    periodic one."""
+    from services.edge import PROBE_BYTES
+
+    node = _offline_edge(tmp_path, link_rate_limit_bps=2e6)
+    node._probe_links()  # nothing reported yet: no step to speak of
+    assert not node._link_stepped
+    node._telemetry()
+    assert node.session.puts[-1][0] == node.keys.telemetry(node.node_id)
+    assert node._told_rates[0] == node.link_rate_bps
+    told = node.link_rate_bps
+    assert told is not None
+    node._told_rates = (told * 2.0, None)  # as if the last report had been 2x the rate measured now
+    node._put(node.keys.peer_probe(node.node_id), bytes(PROBE_BYTES))
+    assert not node._link_stepped
+    node._told_rates = (told * 50.0, None)  # a 100 -> 2 Mbit/s drop
+    node._put(node.keys.peer_probe(node.node_id), bytes(PROBE_BYTES))
+    assert node._link_stepped
+    node._telemetry()
+    assert not node._link_stepped and node._told_rates[0] == node.link_rate_bps

@@ -957,7 +957,8 @@ def test_scheduler_service_forgets_a_node_whose_liveliness_goes() -> None:
 
 def test_scheduler_service_decides_at_once_for_a_new_edge() -> None:
     """A new edge waits for its first decision (services.edge): its first telemetry makes one
-    due now; later telemetry, and that of a camera with nothing left, does not."""
+    due now; later telemetry, and that of a camera with nothing left, does not, unless its
+    measured link rate stepped (by the policy's step ratio, 3)."""
     import zenoh
 
     from proto import Telemetry, encode
@@ -969,17 +970,18 @@ def test_scheduler_service_decides_at_once_for_a_new_edge() -> None:
             self.key_expr = "t"
             self.payload = zenoh.ZBytes(encode(tel))
 
-    def tel(node: str, frames_left: int) -> Telemetry:
+    def tel(node: str, frames_left: int, link_bps: float = 10e6, lan_bps: float | None = None) -> Telemetry:
         return Telemetry(
             node_id=node,
             role="edge",
             profile="jetson-orin-nano",
-            unix_s=100.0,
+            unix_s=100.0 + 50 - frames_left,
             cpu_load=0.5,
             queue_depth=0,
             frames_behind=0,
             exec_ms={"frame": 40.0},
-            link_rate_bps=10e6,
+            link_rate_bps=link_bps,
+            lan_rate_bps=lan_bps,
             bytes_sent=0,
             frames_done=2,
             fps_target=10.0,
@@ -992,6 +994,15 @@ def test_scheduler_service_decides_at_once_for_a_new_edge() -> None:
     node._decide_now.clear()
     node._on_telemetry(Sample(tel("e1", 49)))  # known: the periodic round decides
     assert not node._decide_now.is_set()
+    node._on_telemetry(Sample(tel("e1", 48, link_bps=5e6, lan_bps=100e6)))  # 2x: noise, not a step
+    assert not node._decide_now.is_set()
+    node._on_telemetry(Sample(tel("e1", 47, link_bps=1.5e6, lan_bps=100e6)))  # 100 -> 2 Mbit/s-like
+    assert node._decide_now.is_set()
+    assert node.policy.edges["e1"].link_rate_bps == 1.5e6  # taken at once, unsmoothed
+    node._decide_now.clear()
+    node._on_telemetry(Sample(tel("e1", 46, link_bps=1.5e6, lan_bps=20e6)))  # the local network
+    assert node._decide_now.is_set()
+    node._decide_now.clear()
     node._on_telemetry(Sample(tel("idle", 0)))  # a peer with no camera: nothing to place
     assert not node._decide_now.is_set() and "idle" not in node.policy.edges
 
