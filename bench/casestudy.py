@@ -156,11 +156,14 @@ class _CalibratedTracker:
         self.next_T_world_cam: np.ndarray | None = None
         self._kf: np.ndarray | None = None
 
-    def reset(self, color: np.ndarray, depth_m: np.ndarray, T_world_cam: np.ndarray) -> None:
+    def reset(
+        self, color: np.ndarray, depth_m: np.ndarray, T_world_cam: np.ndarray, index: int | None = None
+    ) -> None:
         """Restart from a known pose (the pipeline's ``resume``): it becomes the last keyframe."""
         self._kf = np.asarray(T_world_cam, np.float64).copy()
 
-    def track(self, color: np.ndarray, depth_m: np.ndarray) -> TrackResult:
+    def track(self, color: np.ndarray, depth_m: np.ndarray, index: int | None = None) -> TrackResult:
+        """The pose handed over for this frame (``index``, the source frame's, is not needed)."""
         T = self.next_T_world_cam
         if T is None:
             raise CaseStudyError("calibrated tracker: no pose was handed over for this frame")
