@@ -883,13 +883,16 @@ class EdgeNode(Node):
                 self._restart_ack_timer(box, seq, self._put(key, payload))
 
     def _check_scheduler(self) -> None:
-        """No decision for ``decision_timeout_s``: the scheduler is gone, fuse locally. Not once
-        the stream has ended: the scheduler forgets a camera with no frames left."""
+        """No decision for ``decision_timeout_s``: the scheduler is gone, fuse locally. Once the
+        stream has ended that is expected (the scheduler forgets a camera with no frames left):
+        no warning then."""
         last = self.last_decision_unix_s
         timeout = self.settings.edge.decision_timeout_s
-        ended = self.t_run_end is not None
-        if self.placement != "local" and not ended and last is not None and time.time() - last > timeout:
-            self.log.warning("no decision for %.0f s: scheduler silent, falling back to local", timeout)
+        if self.placement != "local" and last is not None and time.time() - last > timeout:
+            ended = self.t_run_end is not None
+            (self.log.debug if ended else self.log.warning)(
+                "no decision for %.0f s: scheduler silent, falling back to local", timeout
+            )
             self.placement = "local"
             self.fallbacks += 1
 
