@@ -57,6 +57,7 @@ __all__ = [
     "assign",
     "choose_dvfs_level",
     "evaluate_option",
+    "is_step",
     "options_for",
     "parse_placement",
     "placement_for",
@@ -73,6 +74,16 @@ _REL_EPS = 1e-9
 
 class PolicyError(ValueError):
     """An observation, weight or placement given to the policy was invalid."""
+
+
+def is_step(old: float | None, new: float | None, ratio: float) -> bool:
+    """``new`` is ``ratio`` times ``old`` or more, or ``1/ratio`` times or less: a real change
+    (a link falling from 100 to 2 Mbit/s), not noise. False when either is missing (None or
+    not positive: not measured)."""
+    if old is None or new is None or old <= 0 or new <= 0:
+        return False
+    r = new / old
+    return r >= ratio or r <= 1.0 / ratio
 
 
 def _finite(name: str, value: float, *, minimum: float = 0.0, strict: bool = False) -> None:
@@ -789,8 +800,7 @@ class Scheduler:
         """One EWMA step from ``old`` towards ``new`` after ``dt_s``; a step change replaces it."""
         if old <= 0 or new <= 0 or self.smoothing_tau_s == 0:
             return new  # zero means "not measured": nothing to average with
-        ratio = new / old
-        if ratio >= self.step_ratio or ratio <= 1.0 / self.step_ratio:
+        if is_step(old, new, self.step_ratio):
             return new
         w = 1.0 - math.exp(-max(0.0, dt_s) / self.smoothing_tau_s)
         return old + w * (new - old)

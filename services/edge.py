@@ -71,6 +71,7 @@ from proto import (
 )
 from proto.keys import node_id_from_key
 from proto.sealing import load_key, open_sealed, seal
+from scheduler.policy import is_step
 from scheduler.profiles import load_profile
 from services.config import Settings
 from services.offload_worker import OffloadWorkers
@@ -391,8 +392,7 @@ class EdgeNode(Node):
                 else:
                     self._rate_samples = [*self._rate_samples[-4:], rate]
                     self.link_rate_bps = est = float(np.median(self._rate_samples))
-                told = self._told_rates[1 if lan else 0]
-                if told and not 1.0 / LINK_STEP_RATIO < est / told < LINK_STEP_RATIO:
+                if is_step(self._told_rates[1 if lan else 0], est, LINK_STEP_RATIO):
                     self._link_stepped = True
         return dt
 
@@ -1006,7 +1006,7 @@ class EdgeNode(Node):
                 self.frames_dropped += 1
                 continue
             self.raw_rgbd_bytes += frame.color.nbytes + frame.depth_m.size * 2  # 16-bit depth
-            if self.frames_done % 30 == 0:
+            if self.frames_done % 30 == 0 and self.mode == "local":  # offloading: each packet's size
                 self._measure_offload_size(frame)
             if self.frames_done in (2, 10):
                 self._telemetry()  # a first measurement for the scheduler, before the periodic one

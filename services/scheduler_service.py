@@ -23,7 +23,7 @@ import zenoh
 from proto import Decision, ProtoError, Telemetry, decode, encode
 from proto.keys import node_id_from_key
 from scheduler.policy import Decision as PolicyDecision
-from scheduler.policy import EdgeObservation, Scheduler, TargetObservation, Weights
+from scheduler.policy import EdgeObservation, Scheduler, TargetObservation, Weights, is_step
 from scheduler.profiles import DeviceProfile, ProfileError, load_profile
 from services.config import Settings
 from services.runtime import BLOCK, Node
@@ -120,9 +120,8 @@ class SchedulerNode(Node):
     def _link_stepped(self, held: EdgeObservation, tel: Telemetry) -> bool:
         """The edge's measured uplink or local-network rate moved by the policy's step ratio
         or more against the one held (which the policy then takes at once, unsmoothed)."""
-        r = self.policy.step_ratio
         pairs = ((held.link_rate_bps, tel.link_rate_bps), (held.lan_rate_bps, tel.lan_rate_bps))
-        return any(old and new and not 1.0 / r < new / old < r for old, new in pairs)
+        return any(is_step(old, new, self.policy.step_ratio) for old, new in pairs)
 
     @staticmethod
     def _edge_obs(tel: Telemetry, prof: DeviceProfile) -> EdgeObservation:

@@ -1074,3 +1074,12 @@ def test_a_camera_edge_offers_as_a_peer_only_what_its_own_camera_leaves() -> Non
     assert fast.spare_fps == pytest.approx(100.0 - 30.0)
     assert SchedulerNode._peer_obs(tel("local", None, 10.0), prof).spare_fps == pytest.approx(70.0)
     assert SchedulerNode._peer_obs(tel("local", 0, 10.0), prof).spare_fps == pytest.approx(100.0)
+
+
+def test_is_step_is_a_ratio_either_way_and_never_on_a_missing_value() -> None:
+    from scheduler.policy import is_step
+
+    assert is_step(100e6, 2e6, 3.0) and is_step(2e6, 100e6, 3.0)
+    assert is_step(3.0, 1.0, 3.0) and is_step(1.0, 3.0, 3.0)  # the boundary counts
+    assert not is_step(1.0, 2.9, 3.0) and not is_step(2.9, 1.0, 3.0)
+    assert not is_step(None, 1.0, 3.0) and not is_step(1.0, None, 3.0) and not is_step(0.0, 5.0, 3.0)
