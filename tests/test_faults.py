@@ -211,8 +211,16 @@ def test_router_down_30s_edges_buffer_then_everyone_reconnects(bench: Bench, pla
     if placement == "cloud":
         bench.settings.scheduler.fixed_placement = "cloud"
     bench.start()
+    # Every node up first: an edge still starting when the router goes cannot open its session
+    # (a start-up race, seen once in CI: edge1 exited with "Unable to connect"), which is not
+    # what this test is about.
     bench.wait(
-        lambda st: "cloud" in st and st["cloud"].stats.get("fragments_stored", 0) >= 1, 120, "1 fragment"
+        lambda st: (
+            {"cloud", "scheduler", *bench.edges} <= set(st)
+            and st["cloud"].stats.get("fragments_stored", 0) >= 1
+        ),
+        120,
+        "every node up and 1 fragment",
     )
     bench.cluster.kill("router")
     time.sleep(30.0)
