@@ -18,6 +18,7 @@ from services.config import Settings, ZenohSection
 
 BLOCK = zenoh.CongestionControl.BLOCK
 RELIABLE = zenoh.Reliability.RELIABLE
+ROUTER_RETRY_S = 1.0  # a client node's wait between tries to reach its router at start-up
 
 
 def zenoh_config(z: ZenohSection, node_id: str = "operator", site: str = "local") -> zenoh.Config:
@@ -84,8 +85,36 @@ class Node:
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
 
-    def open(self) -> zenoh.Session:
-        self.session = zenoh.open(zenoh_config(self.settings.zenoh, self.node_id, self.settings.site))
+    def open(self) -> zenoh.Session | None:
+        """Join Zenoh. A client whose router is not up yet (a container started before the
+        router, a router restarting) waits for it: it retries every ``ROUTER_RETRY_S`` seconds
+        until the router answers or ``stop`` is set (then None). Zenoh's own client gives up at
+        once with "Unable to connect". A router or peer that cannot open fails at once."""
+        z = self.settings.zenoh
+        conf = zenoh_config(z, self.node_id, self.settings.site)
+        tries = 0
+        while True:
+            try:
+                self.session = zenoh.open(conf)
+                break
+            except zenoh.ZError as e:
+                if z.mode != "client":
+                    raise
+                tries += 1
+                if tries == 1 or tries % 30 == 0:
+                    self.log.warning(
+                        "router %s not reachable (%s); retrying every %.0f s (%d tries so far)",
+                        ",".join(z.connect) or "(scouted)",
+                        str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__,
+                        ROUTER_RETRY_S,
+                        tries,
+                    )
+                if self.stop.wait(ROUTER_RETRY_S):
+                    self.log.info("stopped while waiting for the router")
+                    return None
+                conf = zenoh_config(z, self.node_id, self.settings.site)
+        if tries:
+            self.log.info("router reachable after %d failed tries", tries)
         self._status_q = self.session.declare_queryable(self.keys.status(self.node_id), self._on_status)
         self._token = self.session.liveliness().declare_token(self.keys.alive(self.node_id))
         self.log.info("joined zenoh as %s (zid %s)", self.settings.zenoh.mode, self.session.zid())
@@ -102,7 +131,8 @@ class Node:
 
     def run(self) -> int:
         self.install_signal_handlers()
-        self.open()
+        if self.open() is None:
+            return 0
         try:
             self.state = "running"
             self.main_loop()

@@ -68,7 +68,15 @@ class Bench:
         r.zenoh.mode, r.zenoh.connect, r.zenoh.listen = "router", [], [f"tcp/127.0.0.1:{self.port}"]
         self.cluster.start("router", "router", r)
 
-    def start(self) -> None:
+    def start(self, router_late_s: float = 0.0) -> None:
+        """The router, then the scheduler and the cloud, then the edges; ``router_late_s`` > 0
+        starts the scheduler and the cloud that long before the router instead (they must wait
+        for it, not exit)."""
+        if router_late_s > 0:
+            self.cluster.start("scheduler", "scheduler", self.settings)
+            self.cluster.start("cloud", "cloud", self.settings)
+            time.sleep(router_late_s)
+            self.cluster.check_alive()
         self.start_router()
         deadline = time.time() + 30
         while self.session is None:
@@ -77,8 +85,9 @@ class Bench:
             except zenoh.ZError:
                 assert time.time() < deadline, "router did not come up"
                 time.sleep(0.2)
-        self.cluster.start("scheduler", "scheduler", self.settings)
-        self.cluster.start("cloud", "cloud", self.settings)
+        if router_late_s <= 0:
+            self.cluster.start("scheduler", "scheduler", self.settings)
+            self.cluster.start("cloud", "cloud", self.settings)
         self.wait(lambda st: "cloud" in st and "scheduler" in st, 60, "cloud and scheduler up")
         for eid, (a, b) in zip(self.edges, split_frames(FRAMES, 2), strict=True):
             es = self.settings.model_copy(deep=True)
@@ -235,6 +244,18 @@ def test_router_down_30s_edges_buffer_then_everyone_reconnects(bench: Bench, pla
     assert all(st[e].stats["frames_done"] == FRAMES // 2 for e in bench.edges)  # kept tracking
     assert all(st[e].stats["fragments_unacked"] == 0 for e in bench.edges)
     assert all(st[e].stats["replay_kept"] == 0 for e in bench.edges)
+
+
+def test_nodes_started_before_the_router_wait_for_it(bench: Bench) -> None:
+    """Containers start in any order (compose's depends_on waits for a container, not for its
+    router to listen): a scheduler and a cloud started 4 s before the router retry until it
+    answers, instead of exiting with Zenoh's "Unable to connect", and the run completes."""
+    bench.start(router_late_s=4.0)
+    final = bench.wait_finished()
+    _check_complete(bench, final)
+    for name in ("scheduler", "cloud"):
+        log = (bench.cluster.work_dir / "logs" / f"{name}.log").read_text()
+        assert "not reachable" in log and "router reachable after" in log, log[-2000:]
 
 
 def test_edge_killed_and_restarted_resumes_where_the_store_ends(bench: Bench) -> None:
