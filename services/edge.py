@@ -885,11 +885,14 @@ class EdgeNode(Node):
     def _check_scheduler(self) -> None:
         """No decision for ``decision_timeout_s``: the scheduler is gone, fuse locally. Once the
         stream has ended that is expected (the scheduler forgets a camera with no frames left):
-        no warning then."""
+        no warning then, nor once every frame has been read (the edge may still be closing its
+        offload session, but it reported no frames left, so the scheduler has forgotten it)."""
         last = self.last_decision_unix_s
         timeout = self.settings.edge.decision_timeout_s
         if self.placement != "local" and last is not None and time.time() - last > timeout:
-            ended = self.t_run_end is not None
+            ended = self.t_run_end is not None or (
+                self.frames_total is not None and self.frames_seen >= self.frames_total
+            )
             (self.log.debug if ended else self.log.warning)(
                 "no decision for %.0f s: scheduler silent, falling back to local", timeout
             )

@@ -317,3 +317,23 @@ def test_a_stepped_link_rate_is_reported_before_the_next_frame(tmp_path: Path) -
     assert node._link_stepped
     node._telemetry()
     assert not node._link_stepped and node._told_rates[0] == node.link_rate_bps
+
+
+def test_silent_scheduler_warns_only_while_frames_are_left(tmp_path: Path, caplog: Any) -> None:
+    """A scheduler that stops deciding means local fusion, with a warning while frames are left;
+    once every frame has been read the scheduler forgets the camera (no frames left), so the
+    same fall-back is expected and logged at debug level, not as a warning."""
+    import logging
+    import time
+
+    node = _offline_edge(tmp_path, decision_timeout_s=0.5)
+    for seen, warned in ((1, True), (2, False)):  # the scene has 2 frames
+        node.placement = "cloud"
+        node.last_decision_unix_s = time.time() - 1.0
+        node.frames_total, node.frames_seen = 2, seen
+        caplog.clear()
+        with caplog.at_level(logging.DEBUG, logger=node.log.name):
+            node._check_scheduler()
+        assert node.placement == "local"
+        silent = [r for r in caplog.records if "scheduler silent" in r.getMessage()]
+        assert [r.levelno for r in silent] == [logging.WARNING if warned else logging.DEBUG]
