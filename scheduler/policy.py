@@ -1023,13 +1023,22 @@ class Scheduler:
         one frame per ``1/spare_fps``, against the chosen option's bottleneck (the current
         placement's discounted by the hysteresis margin). Targets' spare shrinks as they are
         used, so capacity is still shared out, and a full target (no spare) is never taken.
-        Only switches the gate allows are considered."""
+        Only switches the gate allows are considered. Edges that hold an offload now go first,
+        so that the spare capacity they use stays theirs (hysteresis across edges: an edge that
+        reports later does not take a session that is open, and a not-yet-open one is not
+        taken from the edge that was just told to open it)."""
         used: dict[str, float] = {}
         for edge, opts, j in zip(edges, options, chosen, strict=True):
             if opts[j].target_id is not None:
                 used[opts[j].target_id] = used.get(opts[j].target_id, 0.0) + edge.fps_target
         spare = {t.target_id: t.spare_fps for t in targets}
-        for k, (edge, opts) in enumerate(zip(edges, options, strict=True)):
+
+        def holds_offload(k: int) -> bool:
+            cur = gates[k].current
+            return cur is not None and any(o.placement == cur and o.target_id is not None for o in options[k])
+
+        for k in sorted(range(len(edges)), key=lambda k: not holds_offload(k)):
+            edge, opts = edges[k], options[k]
             picked = opts[chosen[k]]
             if picked.feasible or (picked.placement == gates[k].current and gates[k].current_ok):
                 continue

@@ -825,6 +825,21 @@ def test_overloaded_target_taken_only_when_closer_to_keeping_up() -> None:
         assert sched.decide(100.0)["e1"].placement == expect, load_fps
 
 
+def test_an_overloaded_target_stays_with_the_edge_that_holds_it() -> None:
+    # Nothing keeps up (local 0.6 s per 0.1 s frame); the cloud has room for one edge's
+    # overloaded stream (4 fps spare). e2 reports first and takes it; when e1 reports (the
+    # start-up order of a 4-edge run), the held session is kept: e1 reports later, not worse, so
+    # handing it the cloud would only close a session just opened (seen: cloud, then local 0.46 s
+    # later, in a 4-edge live run).
+    sched = Scheduler(stale_after_s=100.0)
+    sched.update_target(make_target(load_fps=96.0))
+    sched.update_edge(make_edge("e2", t_exec_local_s=0.6))
+    assert sched.decide(100.0)["e2"].placement == CLOUD
+    sched.update_edge(make_edge("e1", t_exec_local_s=0.6))
+    d = sched.decide(100.3)
+    assert (d["e1"].placement, d["e2"].placement) == (LOCAL, CLOUD)
+
+
 # --- synthetic telemetry sequences: noise around a tie, step changes ----------------------------
 
 
