@@ -107,7 +107,6 @@ class CloudNode(Node):
             settings.edge.params, self._ingest_local, self.log, resume_seq=self._held_next_seq
         )
         self.frames_rejected = 0
-        self.offload_msg_ms: list[float] = []  # wall time per offloaded message in the worker
         self.refine_history: list[dict] = []
         self.busy_s = 0.0  # time spent fusing, registering and meshing (for the energy model)
         self._lock = threading.Lock()
@@ -357,7 +356,6 @@ class CloudNode(Node):
             dt = time.perf_counter() - t0
             with self._lock:
                 self.busy_s += dt
-                self.offload_msg_ms.append(dt * 1e3)
             if done is not None:
                 assert self.session is not None
                 self.session.put(self.keys.ack(done.edge_id), encode(done), congestion_control=BLOCK)
@@ -372,7 +370,11 @@ class CloudNode(Node):
             queue_depth=self.backlog() + self.frames_inbox.qsize(),
             frames_behind=0,
             exec_ms={"fragment": float(np.mean(self.fusion.fuse_ms[-20:])) if self.fusion.fuse_ms else 0.0}
-            | ({"frame": float(np.mean(self.offload_msg_ms[-30:]))} if self.offload_msg_ms else {}),
+            | (
+                {"frame": float(np.mean(self.workers.steady_packet_ms[-30:]))}
+                if self.workers.steady_packet_ms
+                else {}
+            ),
             link_rate_bps=None,
             rtt_ms=None,
             battery_pct=None,

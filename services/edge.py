@@ -909,7 +909,7 @@ class EdgeNode(Node):
         self._check_scheduler()
         # The first frame (no tracking, lazy initialisation) is not a measure of the others.
         recent = (self.local_ms[1:] if len(self.local_ms) > 1 else self.local_ms)[-30:]
-        served = self.peer_workers.frame_ms[-30:]
+        served = self.peer_workers.steady_frame_ms[-30:]
         exec_ms: dict[str, float] = {}
         if recent:
             exec_ms["frame"] = float(np.mean(recent))

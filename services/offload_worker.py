@@ -36,6 +36,8 @@ from edge_node.offload import FrameDecodeError, decode_frame
 from edge_node.pipeline import EdgeParams, EdgePipeline
 from proto import Fragment, FramePacket, OffloadDone, OffloadEnd, OffloadProgress
 
+WARMUP_PACKETS = 2  # a session's first packets, left out of the frame time a node reports
+
 
 @dataclass
 class OffloadSession:
@@ -78,6 +80,11 @@ class OffloadWorkers:
         self.frames_received = 0
         self.frames_rejected = 0
         self.frame_ms: list[float] = []  # wall ms per tracked-and-fused frame (latency)
+        # The same and the wall ms per whole packet (decoding too), leaving out each session's
+        # first WARMUP_PACKETS: a session's start (its pipeline made, the first step seeded from
+        # features) is not what its frames cost. What this node reports as its frame time.
+        self.steady_frame_ms: list[float] = []
+        self.steady_packet_ms: list[float] = []
         self.busy_s = 0.0  # thread CPU seconds of decoding, tracking and fusing (energy)
         self.last_busy_s = 0.0
         self.wall_busy_s = 0.0
@@ -86,6 +93,7 @@ class OffloadWorkers:
         # that close itself (a re-sent end of the same session gets the same answer).
         self._last_next_seq: dict[str, int] = {}
         self._last_done: dict[str, OffloadDone] = {}
+        self._took = False  # the message being handled was a frame tracked and fused
 
     def on_fragment(self, frag: Fragment) -> None:
         """Hand a fragment on; its time (storing, fusing into the map, relaying) is not ours."""
@@ -107,6 +115,7 @@ class OffloadWorkers:
         """
         t0, c0 = time.perf_counter(), time.thread_time()
         cb0, cbc0, bg0 = self._callback_s, self._callback_cpu_s, self._background_cpu_s
+        self._took = False
         try:
             if isinstance(msg, FramePacket):
                 return self.packet(msg)
@@ -119,6 +128,8 @@ class OffloadWorkers:
             )
             self.wall_busy_s += self.last_wall_busy_s
             self.busy_s += self.last_busy_s
+            if isinstance(msg, FramePacket) and msg.seq >= WARMUP_PACKETS and self._took:
+                self.steady_packet_ms.append(self.last_wall_busy_s * 1e3)
 
     def packet(self, pkt: FramePacket) -> OffloadProgress | None:
         """Track and fuse one offloaded frame (the first of a session only sets the reference);
@@ -176,6 +187,9 @@ class OffloadWorkers:
         frags = w.pipeline.process(frame)
         self._background_cpu_s += w.pipeline.stats.background_cpu_s - bg0
         self.frame_ms.append((time.perf_counter() - t0) * 1e3)
+        self._took = True
+        if pkt.seq >= WARMUP_PACKETS:
+            self.steady_frame_ms.append(self.frame_ms[-1])
         for frag in frags:
             self.on_fragment(frag)
         if not frags:

@@ -498,3 +498,25 @@ def test_live_switch_peer_then_local(scene: Path, tmp_path: Path) -> None:  # no
         assert _ate(bench, scene) < 0.05
     finally:
         bench.close()
+
+
+def test_reported_frame_time_leaves_out_each_sessions_first_packets(small_scene: Path) -> None:
+    """A session's start (its pipeline made, the first step seeded from features) is not what
+    its frames cost: the frame time a cloud or peer reports (``steady_*``) leaves out each
+    session's first ``WARMUP_PACKETS``; the latency record (``frame_ms``) keeps every frame."""
+    from edge_node.offload import encode_frame
+    from edge_node.sources import open_source
+    from services.offload_worker import WARMUP_PACKETS
+
+    src = open_source(str(small_scene))
+    workers = OffloadWorkers(EdgeParams(), lambda _frag: None, logging.getLogger("test"))
+    n = 6
+    for session in (1, 2):
+        for seq in range(n):
+            start = 0 if seq == 0 else None
+            pkt = encode_frame(src.frame(seq), "e0", seq, session=session, fragment_seq_start=start)
+            workers.handle(pkt)
+    assert len(workers.frame_ms) == 2 * n
+    assert len(workers.steady_frame_ms) == len(workers.steady_packet_ms) == 2 * (n - WARMUP_PACKETS)
+    # The packet time holds the frame's own time and its decoding.
+    assert all(p >= f for p, f in zip(workers.steady_packet_ms, workers.steady_frame_ms, strict=True))
