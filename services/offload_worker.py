@@ -93,7 +93,6 @@ class OffloadWorkers:
         # that close itself (a re-sent end of the same session gets the same answer).
         self._last_next_seq: dict[str, int] = {}
         self._last_done: dict[str, OffloadDone] = {}
-        self._took = False  # the message being handled was a frame tracked and fused
 
     def on_fragment(self, frag: Fragment) -> None:
         """Hand a fragment on; its time (storing, fusing into the map, relaying) is not ours."""
@@ -115,7 +114,7 @@ class OffloadWorkers:
         """
         t0, c0 = time.perf_counter(), time.thread_time()
         cb0, cbc0, bg0 = self._callback_s, self._callback_cpu_s, self._background_cpu_s
-        self._took = False
+        n0 = len(self.frame_ms)
         try:
             if isinstance(msg, FramePacket):
                 return self.packet(msg)
@@ -128,7 +127,7 @@ class OffloadWorkers:
             )
             self.wall_busy_s += self.last_wall_busy_s
             self.busy_s += self.last_busy_s
-            if isinstance(msg, FramePacket) and msg.seq >= WARMUP_PACKETS and self._took:
+            if isinstance(msg, FramePacket) and msg.seq >= WARMUP_PACKETS and len(self.frame_ms) > n0:
                 self.steady_packet_ms.append(self.last_wall_busy_s * 1e3)
 
     def packet(self, pkt: FramePacket) -> OffloadProgress | None:
@@ -187,7 +186,6 @@ class OffloadWorkers:
         frags = w.pipeline.process(frame)
         self._background_cpu_s += w.pipeline.stats.background_cpu_s - bg0
         self.frame_ms.append((time.perf_counter() - t0) * 1e3)
-        self._took = True
         if pkt.seq >= WARMUP_PACKETS:
             self.steady_frame_ms.append(self.frame_ms[-1])
         for frag in frags:
