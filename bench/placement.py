@@ -6,7 +6,12 @@ frame rate, no frame dropped, so every run fuses every frame and falling behind 
 run). It is run four times: ``local`` (every edge fuses its own frames), ``peer`` (the camera
 edges offload their frames to the scenario's peer edge, which fuses them and relays the
 fragments), ``cloud`` (frames go to the cloud's fusion worker) and ``scheduled`` (the scheduler
-decides, live, from telemetry).
+decides, live, from telemetry). Where the scenario has a peer with an uplink of its own on the
+camera's local network, a reference run ``cloud-via-peer`` follows: fixed placement
+``cloud-via:<peer>`` (the cloud's work, the frames carried over the peer's uplink). It is not one
+of the issue's three fixed placements, so it is not in the JSON's rows nor in the targets; it is
+printed (marked as a reference) and kept in the details file, so that what the scheduler gains
+from that route is seen beside the route held for the whole run.
 
 Emulated conditions, per edge (``EdgeSection``): the uplink is a token bucket on every payload
 the edge puts (``link_rate_limit_bps``, ``link_rate_schedule`` for a mid-run drop), frames to a
@@ -63,6 +68,7 @@ from services.orchestrator import RunError, run_local
 
 __all__ = [
     "PLACEMENTS",
+    "REFERENCES",
     "ROW_KEYS",
     "SCENARIOS",
     "EdgeSpec",
@@ -74,6 +80,8 @@ __all__ = [
 ]
 
 PLACEMENTS = ("local", "peer", "cloud", "scheduled")
+#: Fixed placements run beside, for reference, where a scenario names them (``Scenario.references``).
+REFERENCES = ("cloud-via-peer",)
 ROW_KEYS = (
     "placement",
     "ate_rmse_m",
@@ -119,6 +127,7 @@ class Scenario:
     width: int = 160
     height: int = 120
     static: bool = True
+    references: tuple[str, ...] = ()
 
     @property
     def edge_ids(self) -> list[str]:
@@ -187,6 +196,7 @@ SCENARIOS: dict[str, Scenario] = {
             width=320,
             height=240,
             static=False,
+            references=("cloud-via-peer",),
         ),
     )
 }
@@ -220,8 +230,8 @@ def scene_dir(scenario: Scenario, frames: int, cache: Path) -> Path:
 
 def settings_for(scenario: Scenario, placement: str, frames: int) -> Settings:
     """The run's settings: the scenario's edges, and a fixed placement unless ``scheduled``."""
-    if placement not in PLACEMENTS:
-        raise PlacementBenchError(f"placement must be one of {PLACEMENTS}, got {placement!r}")
+    if placement not in PLACEMENTS + REFERENCES:
+        raise PlacementBenchError(f"placement must be one of {PLACEMENTS + REFERENCES}, got {placement!r}")
     s = Settings()
     s.run.quiet = True
     s.run.timeout_s = 300
@@ -239,6 +249,7 @@ def settings_for(scenario: Scenario, placement: str, frames: int) -> Settings:
         "local": "local",
         "cloud": "cloud",
         "peer": f"peer:{scenario.peer}",
+        "cloud-via-peer": f"cloud-via:{scenario.peer}",
         "scheduled": None,
     }[placement]
     cams = scenario.cameras
@@ -309,6 +320,7 @@ def row_from_report(report: dict[str, Any], placement: str, cameras: list[str]) 
         "energy_by_node_j": energy,
         "frames_offloaded": {e: per_edge[e].get("frames_offloaded") for e in cameras},
         "frames_to_peer": {e: per_edge[e].get("frames_to_peer") for e in cameras},
+        "frames_via_peer": {e: per_edge[e].get("frames_via_peer") for e in cameras},
         "placement_switches": {e: per_edge[e].get("placement_switches") for e in cameras},
         "final_placement": {e: per_edge[e].get("placement") for e in cameras},
         "link_rate_bps_measured": {e: per_edge[e].get("link_rate_bps") for e in per_edge},
@@ -330,38 +342,75 @@ def run_scenario(
     frames: int | None = None,
     placements: tuple[str, ...] = PLACEMENTS,
     console: Console | None = None,
+    repeats: int = 1,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Run one scenario under each placement; returns (the JSON entry, its details)."""
+    """Run one scenario under each placement; returns (the JSON entry, its details).
+
+    ``repeats`` > 1: every placement is run that many times, interleaved (local, peer, cloud,
+    scheduled, local, ...: a slow spell of the shared host falls on every placement alike), and
+    each row is the run with the median EDP (the lower median for an even count); the details
+    keep every run's EDP, energy and makespan (``repeats``).
+    """
     console = console or Console(stderr=True)
     n = frames or scenario.frames
     if n < 2 * len(scenario.cameras):
         raise PlacementBenchError(f"--frames must be at least {2 * len(scenario.cameras)}, got {n}")
+    if repeats < 1:
+        raise PlacementBenchError(f"--repeats must be at least 1, got {repeats}")
     scene = scene_dir(scenario, n, out_dir / "scenes")
+    refs = [p for p in scenario.references if placements == PLACEMENTS]
+    order = (*placements, *refs)
+    done: dict[str, list[_Run | str]] = {p: [] for p in order}
+    for k in range(repeats):
+        for placement in order:
+            tag = f" (run {k + 1} of {repeats})" if repeats > 1 else ""
+            console.print(f"[bold]{scenario.name}[/bold]: {placement}{tag} ...", highlight=False)
+            run_dir = out_dir / scenario.name / placement
+            if repeats > 1:
+                run_dir = run_dir / f"run{k + 1}"
+            try:
+                report = run_local(
+                    settings_for(scenario, placement, n), str(scene), run_dir, n_edges=len(scenario.edges)
+                )
+            except RunError as e:  # one failed run is reported as such; the others still count
+                console.print(f"[red]{scenario.name} / {placement} failed: {e}[/red]")
+                done[placement].append(str(e))
+                continue
+            done[placement].append(row_from_report(report, placement, scenario.cameras))
     rows, details = [], []
-    for placement in placements:
-        console.print(f"[bold]{scenario.name}[/bold]: {placement} ...", highlight=False)
-        run_dir = out_dir / scenario.name / placement
-        try:
-            report = run_local(
-                settings_for(scenario, placement, n), str(scene), run_dir, n_edges=len(scenario.edges)
-            )
-        except RunError as e:  # one failed run is reported as such; the others still count
-            console.print(f"[red]{scenario.name} / {placement} failed: {e}[/red]")
+    for placement in order:
+        ok = sorted((r for r in done[placement] if isinstance(r, _Run)), key=lambda r: r.row["edp_js"])
+        errors = [r for r in done[placement] if isinstance(r, str)]
+        if not ok:
             rows.append({k: (placement if k == "placement" else None) for k in ROW_KEYS})
-            details.append({"placement": placement, "error": str(e), "energy_by_node_j": {}})
+            details.append({"placement": placement, "error": errors[0], "energy_by_node_j": {}})
             continue
-        r = row_from_report(report, placement, scenario.cameras)
-        rows.append(r.row)
-        details.append(r.details)
-    return {"scenario": scenario.name, "rows": rows}, {
+        median = ok[(len(ok) - 1) // 2]
+        median.details["row"] = median.row
+        if repeats > 1:
+            median.details["median_of"] = len(ok)
+            median.details["failed_runs"] = len(errors)
+            median.details["repeats"] = [
+                {"edp_js": r.row["edp_js"], "energy_j": r.row["energy_j"], "seconds": r.details["seconds"]}
+                if isinstance(r, _Run)
+                else {"error": r}
+                for r in done[placement]
+            ]
+        rows.append(median.row)
+        details.append(median.details)
+    main = [r for r in rows if r["placement"] in PLACEMENTS]
+    reference_runs = [d for d in details if d["placement"] in REFERENCES]
+    runs = [d for d in details if d["placement"] not in REFERENCES]
+    return {"scenario": scenario.name, "rows": main}, {
         "scenario": scenario.name,
         "description": scenario.description,
         "frames": n,
         "fps_hz": scenario.fps_hz,
         "resolution": [scenario.width, scenario.height],
         "edges": {e: spec.__dict__ for e, spec in zip(scenario.edge_ids, scenario.edges, strict=True)},
-        "runs": details,
-        "targets": targets(rows, static=scenario.static),
+        "runs": runs,
+        "references": reference_runs,
+        "targets": targets(main, static=scenario.static),
     }
 
 
@@ -406,7 +455,12 @@ def print_table(entry: dict[str, Any], details: dict[str, Any], console: Console
         "bytes",
     ):
         t.add_column(col, justify="left" if col.startswith(("placement", "energy")) else "right")
-    for row, d in zip(entry["rows"], details["runs"], strict=True):
+    refs = details.get("references") or []
+    pairs = list(zip(entry["rows"], details["runs"], strict=True))
+    pairs += [(d.get("row") or {"placement": d["placement"], "edp_js": None}, d) for d in refs]
+    for row, d in pairs:
+        if d["placement"] in REFERENCES:
+            row = {**row, "placement": f"{row['placement']} (reference)"}
         if row["edp_js"] is None:
             t.add_row(row["placement"], *(["failed"] + [""] * 7))
             continue
@@ -431,6 +485,16 @@ def print_table(entry: dict[str, Any], details: dict[str, Any], console: Console
             f"{common.fmt(tg['fscore_gap_to_best'], '.3f')}: targets {'met' if tg['met'] else 'NOT met'}",
             highlight=False,
         )
+    for d in refs:
+        if d.get("row") and d["row"]["edp_js"] and tg:
+            by = {r["placement"]: r["edp_js"] for r in entry["rows"]}
+            ref_edp = d["row"]["edp_js"]
+            console.print(
+                f"reference {d['placement']} (not one of the fixed placements compared): EDP "
+                f"{ref_edp / by[tg['best_fixed']]:.3f} of the best fixed; scheduled/reference "
+                f"{by['scheduled'] / ref_edp:.3f}",
+                highlight=False,
+            )
 
 
 def write_chart(entries: list[dict[str, Any]], path: Path) -> None:
@@ -463,6 +527,7 @@ def run_placement_bench(
     frames: int | None = None,
     out_dir: Path | None = None,
     quiet: bool = False,
+    repeats: int = 1,
 ) -> dict[str, Any] | list[dict[str, Any]]:
     """``edgerecon bench placement``: run, print, write the JSON, its details and a bar chart."""
     names = list(SCENARIOS) if scenario == "all" else [scenario]
@@ -474,7 +539,7 @@ def run_placement_bench(
     console = Console(stderr=True, quiet=quiet)
     entries, details = [], []
     for name in names:
-        entry, det = run_scenario(SCENARIOS[name], out_dir, frames=frames, console=console)
+        entry, det = run_scenario(SCENARIOS[name], out_dir, frames=frames, console=console, repeats=repeats)
         entries.append(entry)
         details.append(det)
         print_table(entry, det, console)

@@ -96,6 +96,26 @@ class Keys:
         """Every edge's frames offloaded to ``peer_id`` (what that peer subscribes to)."""
         return f"{self.prefix}/edge/*/peer/{validate_segment(peer_id, 'peer_id')}/frames"
 
+    def peer_forward(self, origin_id: str, peer_id: str) -> str:
+        """Frames ``origin_id`` hands peer ``peer_id`` to forward to the cloud (placement
+        ``cloud-via:<peer_id>``): under the origin's own keys, like ``peer_frames``."""
+        o = validate_segment(origin_id, "origin_id")
+        return f"{self.prefix}/edge/{o}/peer/{validate_segment(peer_id, 'peer_id')}/forward"
+
+    def peer_forward_for(self, peer_id: str) -> str:
+        """Every edge's frames for ``peer_id`` to forward (what that peer subscribes to)."""
+        return f"{self.prefix}/edge/*/peer/{validate_segment(peer_id, 'peer_id')}/forward"
+
+    def relay_frames(self, peer_id: str, origin_id: str) -> str:
+        """``origin_id``'s offloaded frames as peer ``peer_id`` forwards them to the cloud, under
+        the peer's own keys (the access control's "an edge puts only under its own keys")."""
+        p = validate_segment(peer_id, "peer_id")
+        return f"{self.prefix}/edge/{p}/relay/{validate_segment(origin_id, 'origin_id')}/frames"
+
+    def relay_frames_all(self) -> str:
+        """Every forwarded frame (the cloud subscribes here as well as to ``frames_all``)."""
+        return f"{self.prefix}/edge/*/relay/*/frames"
+
     def peer_probe(self, origin_id: str) -> str:
         """Where an edge puts a probe payload to measure its local-network rate (nobody listens)."""
         return f"{self.prefix}/edge/{validate_segment(origin_id, 'origin_id')}/peer-probe"

@@ -43,8 +43,9 @@ __all__ = [
 
 #: Edge, node and site ids: safe as a single Zenoh key segment and as a file name.
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
-#: Where work runs: on the edge itself, in the cloud, or on a named peer edge.
-PLACEMENT_PATTERN = r"^(local|cloud|peer:[A-Za-z0-9_-]{1,64})$"
+#: Where work runs: on the edge itself, in the cloud, on a named peer edge, or in the cloud with
+#: the frames carried over a named peer edge's uplink (``cloud-via:<peer>``).
+PLACEMENT_PATTERN = r"^(local|cloud|peer:[A-Za-z0-9_-]{1,64}|cloud-via:[A-Za-z0-9_-]{1,64})$"
 
 Identifier = Annotated[str, Field(pattern=ID_PATTERN)]
 Placement = Annotated[str, Field(pattern=PLACEMENT_PATTERN)]

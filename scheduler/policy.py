@@ -1,4 +1,5 @@
-"""Placement policy: where each edge's per-frame work runs (``local``, ``cloud`` or ``peer:<id>``).
+"""Placement policy: where each edge's per-frame work runs (``local``, ``cloud``, ``peer:<id>`` or
+``cloud-via:<id>``).
 
 The service turns Zenoh telemetry into :class:`EdgeObservation` and :class:`TargetObservation`
 and asks a :class:`Scheduler` to decide; everything here is plain arithmetic over those
@@ -18,6 +19,16 @@ Per-frame model of one option (all energies modelled from device profiles, never
   busy only while encoding, idle for the rest of the period (its radio still spends
   ``radio_j_per_byte·D``); the target spends its busy power for its ``T_exec`` plus its own
   radio/NIC energy for receiving ``D``.
+* ``cloud-via:<id>`` — the cloud's work, with the frames carried over peer ``<id>``'s uplink: the
+  edge sends ``D`` over its local network to the peer (the slower of the edge's measured local
+  network rate and the peer's), the peer forwards it over its own measured uplink (the slower of
+  that and the cloud's), and the cloud executes it.
+  ``L = 8·D/R_lan + 8·D/R_peer_up + t_encode_s + T_exec_cloud + rtt_s``. The edge's energy is as
+  for any offload; the target's is the cloud's plus the peer's radio for receiving and sending
+  ``D`` (forwarding is a copy, its compute is not modelled). Offered only to an edge that has
+  measured a local network apart from its uplink, through a peer that has measured its uplink:
+  without a separate local network the frames would cross the edge's own uplink anyway. It uses
+  the cloud's capacity; the peer's uplink is not shared out between several relaying edges.
 
 The cost is the seed's ``C = α·L + β·E`` with ``E = target_energy_j + k·edge_energy_j``, where
 ``k = battery_beta_boost`` when the edge's battery is below ``low_battery_pct`` and 1 otherwise:
@@ -46,6 +57,7 @@ __all__ = [
     "CLOUD",
     "LOCAL",
     "PEER_PREFIX",
+    "VIA_PREFIX",
     "Decision",
     "DvfsChoice",
     "EdgeObservation",
@@ -66,6 +78,7 @@ __all__ = [
 LOCAL = "local"
 CLOUD = "cloud"
 PEER_PREFIX = "peer:"
+VIA_PREFIX = "cloud-via:"
 
 # Slack on "≤" comparisons of times and capacities, so that a value equal to the limit up to
 # floating-point rounding counts as meeting it.
@@ -160,7 +173,9 @@ class TargetObservation:
 
     ``capacity_fps`` is the total frame rate it can absorb, ``load_fps`` what is already
     committed to it by others (not by this scheduler's own current assignment, or it would be
-    counted twice), ``t_exec_s_per_frame`` its measured time for one frame.
+    counted twice), ``t_exec_s_per_frame`` its measured time for one frame. ``uplink_bps``: a
+    peer's own measured uplink rate, over which it can forward frames to the cloud
+    (``cloud-via:<id>``); None when it has not measured one.
     """
 
     target_id: str
@@ -171,6 +186,7 @@ class TargetObservation:
     link_rate_bps: float
     t_exec_s_per_frame: float
     unix_s: float
+    uplink_bps: float | None = None
 
     def __post_init__(self) -> None:
         _check_id("target_id", self.target_id)
@@ -182,6 +198,8 @@ class TargetObservation:
         _finite("link_rate_bps", self.link_rate_bps, strict=True)
         _finite("t_exec_s_per_frame", self.t_exec_s_per_frame)
         _finite("unix_s", self.unix_s, minimum=-math.inf)
+        if self.uplink_bps is not None:
+            _finite("uplink_bps", self.uplink_bps, strict=True)
 
     @property
     def spare_fps(self) -> float:
@@ -241,6 +259,8 @@ class OptionCost:
     # Seconds per frame it would deliver: the bottleneck, or one frame per 1/spare_fps when the
     # target is short of capacity (inf when it has none spare). Compared when nothing keeps up.
     effective_period_s: float = 0.0
+    # cloud-via:<id>: the peer whose uplink carries the frames.
+    relay_id: str | None = None
 
 
 def placement_for(target: TargetObservation) -> str:
@@ -248,8 +268,9 @@ def placement_for(target: TargetObservation) -> str:
     return CLOUD if target.kind == "cloud" else f"{PEER_PREFIX}{target.target_id}"
 
 
-def parse_placement(placement: str) -> tuple[Literal["local", "cloud", "peer"], str | None]:
-    """Split a placement string into its kind and, for a peer, the peer's id."""
+def parse_placement(placement: str) -> tuple[Literal["local", "cloud", "peer", "via"], str | None]:
+    """Split a placement string into its kind and, for a peer (``peer:<id>``, or ``via`` for
+    ``cloud-via:<id>``), the peer's id."""
     if placement == LOCAL:
         return "local", None
     if placement == CLOUD:
@@ -258,7 +279,13 @@ def parse_placement(placement: str) -> tuple[Literal["local", "cloud", "peer"], 
         peer_id = placement[len(PEER_PREFIX) :]
         _check_id("peer id in placement", peer_id)
         return "peer", peer_id
-    raise PolicyError(f"placement must be 'local', 'cloud' or 'peer:<id>', got {placement!r}")
+    if isinstance(placement, str) and placement.startswith(VIA_PREFIX):
+        peer_id = placement[len(VIA_PREFIX) :]
+        _check_id("peer id in placement", peer_id)
+        return "via", peer_id
+    raise PolicyError(
+        f"placement must be 'local', 'cloud', 'peer:<id>' or 'cloud-via:<id>', got {placement!r}"
+    )
 
 
 def _stage_check(
@@ -287,10 +314,12 @@ def evaluate_option(
     weights: Weights,
     *,
     max_latency_s: float | None = None,
+    relay: TargetObservation | None = None,
 ) -> OptionCost:
     """Model one frame of ``edge`` under ``placement`` (see the module docstring for the model).
 
-    ``target`` must be ``None`` for ``local`` and the matching target otherwise.
+    ``target`` must be ``None`` for ``local`` and the matching target otherwise (the cloud for
+    ``cloud-via:<id>``, whose peer is ``relay``).
     """
     kind, peer_id = parse_placement(placement)
     if max_latency_s is not None:
@@ -322,23 +351,45 @@ def evaluate_option(
         capacity_ok = True
         effective_s = bottleneck
         target_id = None
+        relay_id = None
     else:
         if target is None:
             raise PolicyError(f"placement {placement!r} needs its target observation")
-        if target.kind != kind or (kind == "peer" and target.target_id != peer_id):
+        want_kind = "cloud" if kind == "via" else kind
+        if target.kind != want_kind or (kind == "peer" and target.target_id != peer_id):
             raise PolicyError(
                 f"placement {placement!r} does not match target {target.target_id!r} ({target.kind})"
             )
         if kind == "peer" and target.target_id == edge.edge_id:
             raise PolicyError(f"edge {edge.edge_id!r} cannot offload to itself")
         data_bytes = edge.frame_bytes_offload
-        # Frames to a peer cross the local network when the edge has measured one; the cloud is
-        # behind the edge's uplink.
-        edge_rate = edge.lan_rate_bps if kind == "peer" and edge.lan_rate_bps else edge.link_rate_bps
-        rate_bps = min(edge_rate, target.link_rate_bps)
-        t_tx = transfer_time_s(data_bytes, rate_bps)
+        stages: dict[str, float] = {"edge encode": edge.t_encode_s}
+        relay_id = None
+        if kind == "via":
+            if relay is None or relay.kind != "peer" or relay.target_id != peer_id:
+                raise PolicyError(f"placement {placement!r} needs peer {peer_id!r}'s observation as relay")
+            if relay.target_id == edge.edge_id:
+                raise PolicyError(f"edge {edge.edge_id!r} cannot relay through itself")
+            if relay.uplink_bps is None:
+                raise PolicyError(f"peer {relay.target_id!r} has no measured uplink to relay over")
+            relay_id = relay.target_id
+            # Two hops: the local network to the peer, then the peer's uplink to the cloud.
+            hop1_bps = min(edge.lan_rate_bps or edge.link_rate_bps, relay.link_rate_bps)
+            hop2_bps = min(relay.uplink_bps, target.link_rate_bps)
+            t_hop2 = transfer_time_s(data_bytes, hop2_bps)
+            stages["frame to peer"] = t_tx = transfer_time_s(data_bytes, hop1_bps)
+            stages["peer uplink"] = t_hop2
+            rate_bps = hop1_bps
+        else:
+            # Frames to a peer cross the local network when the edge has measured one; the cloud
+            # is behind the edge's uplink.
+            edge_rate = edge.lan_rate_bps if kind == "peer" and edge.lan_rate_bps else edge.link_rate_bps
+            rate_bps = min(edge_rate, target.link_rate_bps)
+            stages["frame uplink"] = t_tx = transfer_time_s(data_bytes, rate_bps)
+            t_hop2 = 0.0
         t_target = target.t_exec_s_per_frame
-        latency = latency_s(data_bytes, rate_bps, edge.t_encode_s + t_target) + edge.rtt_s
+        stages["target compute"] = t_target
+        latency = latency_s(data_bytes, rate_bps, edge.t_encode_s + t_target) + t_hop2 + edge.rtt_s
         edge_e = energy_j(
             profile.p_idle_w,
             max(0.0, period_s - edge.t_encode_s),
@@ -350,12 +401,9 @@ def evaluate_option(
         target_e = energy_j(
             0.0, 0.0, target.profile.p_active_w, t_target, target.profile.radio_j_per_byte, data_bytes
         )
-        bottleneck, feasible, reason = _stage_check(
-            {"edge encode": edge.t_encode_s, "frame uplink": t_tx, "target compute": t_target},
-            period_s,
-            latency,
-            max_latency_s,
-        )
+        if relay is not None and kind == "via":
+            target_e += 2.0 * relay.profile.radio_j_per_byte * data_bytes  # received, then sent
+        bottleneck, feasible, reason = _stage_check(stages, period_s, latency, max_latency_s)
         capacity_ok = target.spare_fps >= edge.fps_target * (1 - _REL_EPS)
         if capacity_ok:
             effective_s = bottleneck
@@ -380,6 +428,7 @@ def evaluate_option(
         reason=reason,
         capacity_ok=capacity_ok,
         effective_period_s=effective_s,
+        relay_id=relay_id,
     )
 
 
@@ -404,16 +453,35 @@ def options_for(
     weights: Weights,
     *,
     max_latency_s: float | None = None,
+    relays: bool = True,
 ) -> list[OptionCost]:
-    """Every placement of ``edge``: ``local`` first, then each target except the edge itself."""
+    """Every placement of ``edge``: ``local`` first, then each target except the edge itself,
+    then (with ``relays``) the cloud via each peer that can carry the frames (see the module
+    docstring: the edge has measured a local network of its own, the peer its uplink)."""
     _check_targets(targets)
     options = [evaluate_option(edge, LOCAL, None, weights, max_latency_s=max_latency_s)]
-    for target in sorted(targets, key=lambda t: (t.kind != "cloud", t.target_id)):
+    ordered = sorted(targets, key=lambda t: (t.kind != "cloud", t.target_id))
+    for target in ordered:
         if target.kind == "peer" and target.target_id == edge.edge_id:
             continue
         options.append(
             evaluate_option(edge, placement_for(target), target, weights, max_latency_s=max_latency_s)
         )
+    cloud = next((t for t in ordered if t.kind == "cloud"), None)
+    if relays and cloud is not None and edge.lan_rate_bps:
+        for peer in ordered:
+            if peer.kind != "peer" or peer.target_id == edge.edge_id or peer.uplink_bps is None:
+                continue
+            options.append(
+                evaluate_option(
+                    edge,
+                    f"{VIA_PREFIX}{peer.target_id}",
+                    cloud,
+                    weights,
+                    max_latency_s=max_latency_s,
+                    relay=peer,
+                )
+            )
     return options
 
 
@@ -648,6 +716,7 @@ def assign(
     max_latency_s: float | None = None,
     exact_max_edges: int = 8,
     exact_max_combinations: int = 1_000_000,
+    relays: bool = True,
 ) -> dict[str, OptionCost]:
     """Choose one placement per edge, minimising Σ C subject to target capacity.
 
@@ -664,7 +733,7 @@ def assign(
     ids = [e.edge_id for e in edges]
     if len(set(ids)) != len(ids):
         raise PolicyError(f"duplicate edge_id in {ids}")
-    options = [options_for(e, targets, weights, max_latency_s=max_latency_s) for e in edges]
+    options = [options_for(e, targets, weights, max_latency_s=max_latency_s, relays=relays) for e in edges]
     cands = [_candidates(opts, [(0.0 if o.feasible else 1.0, o.cost) for o in opts]) for opts in options]
     spare = {t.target_id: t.spare_fps for t in targets}
     chosen = _solve(
@@ -758,6 +827,7 @@ class Scheduler:
         max_dwell_s: float = 32.0,
         flap_window_s: float = 30.0,
         decisive_factor: float = 2.0,
+        relays: bool = True,
     ) -> None:
         _finite("stale_after_s", stale_after_s, strict=True)
         _finite("hysteresis", hysteresis)
@@ -785,6 +855,7 @@ class Scheduler:
         self.max_dwell_s = float(max_dwell_s)
         self.flap_window_s = float(flap_window_s)
         self.decisive_factor = float(decisive_factor)
+        self.relays = bool(relays)
         self._edges: dict[str, EdgeObservation] = {}
         self._targets: dict[str, TargetObservation] = {}
         self._placement: dict[str, str] = {}
@@ -842,6 +913,8 @@ class Scheduler:
         if held is not None and held.kind == obs.kind:
             dt = obs.unix_s - held.unix_s
             changes = {f: self._smooth(getattr(held, f), getattr(obs, f), dt) for f in self._TARGET_SMOOTHED}
+            if obs.uplink_bps is not None and held.uplink_bps is not None:
+                changes["uplink_bps"] = self._smooth(held.uplink_bps, obs.uplink_bps, dt)
             obs = dataclasses.replace(obs, **changes)
         self._targets[obs.target_id] = obs
         return True
@@ -899,7 +972,10 @@ class Scheduler:
         self._drop_stale(now_s)
         targets = self._usable_targets()
         edges = sorted(self._edges.values(), key=lambda e: e.edge_id)
-        options = [options_for(e, targets, self.weights, max_latency_s=self.max_latency_s) for e in edges]
+        options = [
+            options_for(e, targets, self.weights, max_latency_s=self.max_latency_s, relays=self.relays)
+            for e in edges
+        ]
         gates = [self._gate(e, opts, now_s) for e, opts in zip(edges, options, strict=True)]
         cands = [self._candidates(e, opts, gate) for e, opts, gate in zip(edges, options, gates, strict=True)]
         chosen = _solve(

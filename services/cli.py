@@ -330,13 +330,19 @@ def bench_placement(
         "bench-placement.json"
     ),
     frames: Annotated[int | None, typer.Option(help="frames per scenario (default: its own)", min=2)] = None,
+    repeats: Annotated[
+        int,
+        typer.Option(
+            help="runs of each placement, interleaved; each row is the run with the median EDP", min=1
+        ),
+    ] = 1,
     quiet: QuietOpt = False,
 ) -> None:
     """Each fixed placement (local, peer, cloud) and the scheduler on the same frames, emulated links."""
     from bench.placement import PlacementBenchError, run_placement_bench
 
     try:
-        _bench(lambda: run_placement_bench(scenario, json_out, frames=frames, quiet=quiet))
+        _bench(lambda: run_placement_bench(scenario, json_out, frames=frames, quiet=quiet, repeats=repeats))
     except PlacementBenchError as e:
         _fail(str(e))
 

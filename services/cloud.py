@@ -50,6 +50,7 @@ from proto import (
     decode,
     encode,
 )
+from proto.errors import BadKey
 from proto.keys import edge_id_from_key, parse_fragment_key, parse_relay_fragment_key
 from proto.sealing import SealingError, is_sealed, load_key, open_sealed
 from scheduler.profiles import load_profile
@@ -107,6 +108,7 @@ class CloudNode(Node):
             settings.edge.params, self._ingest_local, self.log, resume_seq=self._held_next_seq
         )
         self.frames_rejected = 0
+        self.frames_via_peer = 0  # offloaded frames a peer forwarded (cloud-via:<peer>)
         self.refine_history: list[dict] = []
         self.busy_s = 0.0  # time spent fusing, registering and meshing (for the energy model)
         self._lock = threading.Lock()
@@ -304,11 +306,24 @@ class CloudNode(Node):
             self.log.warning("refused frame on %s: %s", key, e)
             return
         edge_id = msg.meta.edge_id if isinstance(msg, FramePacket) else msg.edge_id
-        if f"/edge/{edge_id}/frames" not in key:
+        if key != self._frames_key_of(key, edge_id):
             self.frames_rejected += 1
             self.log.warning("refused frame on %s: it says it is from %s", key, edge_id)
             return
+        if "/relay/" in key:
+            self.frames_via_peer += isinstance(msg, FramePacket)
         self.frames_inbox.put(msg)  # blocks when full: back-pressure to the edge
+
+    def _frames_key_of(self, key: str, edge_id: str) -> str | None:
+        """Where ``edge_id``'s frames may arrive: its own ``edge/<id>/frames``, or, forwarded by a
+        peer (``cloud-via:<peer>``), that peer's ``edge/<peer>/relay/<id>/frames``."""
+        parts = key.split("/")
+        try:
+            if len(parts) == 8 and parts[5] == "relay":
+                return self.keys.relay_frames(parts[4], edge_id)
+            return self.keys.frames(edge_id)
+        except BadKey:
+            return None
 
     def _ingest_local(self, frag: Fragment) -> None:
         """A fragment made here from offloaded frames: stored, then fused by the main thread like
@@ -660,6 +675,7 @@ class CloudNode(Node):
             s.declare_subscriber(self.keys.fragments_all(), self._on_fragment),
             s.declare_subscriber(self.keys.relay_fragments_all(), self._on_relay_fragment),
             s.declare_subscriber(self.keys.frames_all(), self._on_frames),
+            s.declare_subscriber(self.keys.relay_frames_all(), self._on_frames),
             s.declare_queryable(self.keys.mesh(), self._on_mesh_query),
             s.declare_queryable(self.keys.control(self.node_id, "finalize"), self._on_finalize),
             s.declare_queryable(self.keys.stream_heads_all(), self._on_stream_query),
@@ -771,6 +787,7 @@ class CloudNode(Node):
             "fragments_reloaded": self.reloaded,
             "frames_offloaded_received": self.workers.frames_received,
             "frames_offloaded_rejected": self.frames_rejected + self.workers.frames_rejected,
+            "frames_offloaded_via_peer": self.frames_via_peer,
             "offload_frame_ms_p50": float(np.median(self.workers.frame_ms))
             if self.workers.frame_ms
             else None,

@@ -185,9 +185,14 @@ class SchedulerSection(BaseModel):
     stale_after_s: float = Field(5.0, gt=0)
     decide_interval_s: float = Field(0.5, gt=0)
     peers: bool = Field(True, description="offer every edge as a peer target (placement peer:<id>)")
+    relays: bool = Field(
+        True,
+        description="offer the cloud over a peer edge's uplink (placement cloud-via:<id>) to an edge "
+        "that has measured a local network apart from its uplink",
+    )
     fixed_placement: str | None = Field(
         None,
-        pattern=r"^(local|cloud|peer:[A-Za-z0-9_-]{1,64})$",
+        pattern=r"^(local|cloud|peer:[A-Za-z0-9_-]{1,64}|cloud-via:[A-Za-z0-9_-]{1,64})$",
         description="publish this placement for every edge instead of deciding (fixed-placement runs);"
         " empty means decide",
     )

@@ -46,6 +46,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -228,6 +229,21 @@ def parse_peer(placement: str) -> str | None:
     return placement[len("peer:") :] if placement.startswith("peer:") else None
 
 
+def parse_via(placement: str) -> str | None:
+    """The relaying peer's id of a ``cloud-via:<id>`` placement, else ``None``."""
+    return placement[len("cloud-via:") :] if placement.startswith("cloud-via:") else None
+
+
+@dataclass(frozen=True)
+class _Forward:
+    """A frame message another edge handed us to forward to the cloud (``cloud-via:<us>``):
+    opened (unsealed), checked, and sent on under our relay key by the forwarding thread."""
+
+    origin: str
+    data: bytes
+    is_frame: bool  # a FramePacket (else the session's OffloadEnd)
+
+
 class EdgeNode(Node):
     role = "edge"
 
@@ -320,6 +336,10 @@ class EdgeNode(Node):
         self._durable: tuple[int, int, np.ndarray] | None = None  # (packets before, next seq, T)
         self._targets_down: set[str] = set()
         self._target_lost = threading.Event()
+        # cloud-via:<peer>: the relaying peer went away (the cloud did not), so the session is
+        # closed with the cloud directly, over our own uplink (``_via_direct``).
+        self._relay_lost = threading.Event()
+        self._via_direct = False
         self.frames_replayed = 0
         self.offload_fallbacks = 0
         self.fragments_remote = 0
@@ -335,6 +355,13 @@ class EdgeNode(Node):
         self.relay_outboxes: dict[str, Outbox] = {}
         self.relayed_fragments = 0
         self.relay_bytes = 0
+        # As a relay (cloud-via:<us>): frames other edges hand us for the cloud, sent on over our
+        # uplink by a thread of their own (forwarding is I/O; it must not wait behind fusion).
+        self.forward_inbox: queue.Queue[_Forward] = queue.Queue(maxsize=256)
+        self.frames_forwarded = 0
+        self.forward_bytes = 0
+        self.forward_cpu_s = 0.0  # thread CPU of forwarding / cpu_share (part of T_exec)
+        self.frames_via_peer = 0
 
     # -- transport ---------------------------------------------------------------------------
     def _seal(self, key: str, payload: bytes) -> bytes:
@@ -380,7 +407,8 @@ class EdgeNode(Node):
                 )
         self.session.put(key, payload, congestion_control=BLOCK)
         dt = time.perf_counter() - t0
-        self.bytes_sent += len(payload)
+        with self._lock:  # the forwarding thread puts too
+            self.bytes_sent += len(payload)
         if dt > 0 and len(payload) >= 8 * 1024:
             # BLOCK returns once the bytes are handed to the link (after the token bucket's wait):
             # a measured rate from a real transfer, the median of the last few.
@@ -401,7 +429,8 @@ class EdgeNode(Node):
 
         Sent before the first telemetry, so that the scheduler's first decision uses measured
         rates, not a default: an edge that starts local behind a slow uplink it has not measured
-        would fuse a whole fragment before its first transfer told anyone otherwise.
+        would fuse a whole fragment before its first transfer told anyone otherwise; a peer, so
+        that the scheduler knows the uplink it could forward other edges' frames over.
         """
         self._put(self.keys.peer_probe(self.node_id), bytes(PROBE_BYTES))
         if self.lan_shaper is not None:
@@ -472,12 +501,16 @@ class EdgeNode(Node):
             if node_id == self._target_node(self.mode):
                 self.log.warning("offload target %s lost its liveliness", node_id)
                 self._target_lost.set()
+            elif node_id == parse_via(self.mode):
+                self.log.warning("relaying peer %s lost its liveliness", node_id)
+                self._relay_lost.set()
         else:
             self._targets_down.discard(node_id)
 
     def _target_node(self, mode: str) -> str | None:
-        """The node id behind a placement (None for local)."""
-        if mode == "cloud":
+        """The node id that executes a placement's work (None for local): the cloud also for
+        ``cloud-via:<peer>``, whose frames only pass through the peer."""
+        if mode == "cloud" or parse_via(mode) is not None:
             return self.settings.cloud.id
         return parse_peer(mode)
 
@@ -510,6 +543,43 @@ class EdgeNode(Node):
             self.log.warning("refused peer frame on %s: it says it is from %s", key, origin)
             return
         self.peer_inbox.put(msg)  # blocks when full: back-pressure to the origin
+
+    def _on_peer_forward(self, sample: zenoh.Sample) -> None:
+        """A frame (or a session's end) another edge sends to the cloud through us."""
+        key = str(sample.key_expr)
+        try:
+            data = self._unseal(key, sample.payload.to_bytes())
+            msg = decode(data, (FramePacket, OffloadEnd), limits=self.limits)
+        except ProtoError as e:
+            self.log.warning("refused frame to forward on %s: %s", key, e)
+            return
+        origin = msg.meta.edge_id if isinstance(msg, FramePacket) else msg.edge_id
+        if key != self.keys.peer_forward(origin, self.node_id) or origin == self.node_id:
+            self.log.warning("refused frame to forward on %s: it says it is from %s", key, origin)
+            return
+        self.forward_inbox.put(_Forward(origin, data, isinstance(msg, FramePacket)))  # blocks when full
+
+    def _forward_loop(self) -> None:
+        """The forwarding thread: every frame handed to us goes on to the cloud, in order, over
+        our (emulated) uplink, under our own relay key. Nothing is kept: the origin keeps its
+        frames until the cloud's fragments cover them, and falls back if we die."""
+        while not self.stop.is_set():
+            try:
+                item = self.forward_inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            key = self.keys.relay_frames(self.node_id, item.origin)
+            payload = self._seal(key, item.data)  # (its CPU time is counted by _seal)
+            c0 = time.thread_time()
+            try:
+                self._put(key, payload)
+            except zenoh.ZError as e:  # the session closing under us at shutdown
+                self.log.warning("could not forward a frame of %s: %s", item.origin, e)
+                continue
+            with self._lock:
+                self.forward_cpu_s += (time.thread_time() - c0) / self.throttle.share
+                self.frames_forwarded += item.is_frame
+                self.forward_bytes += len(payload)
 
     # -- serving as a peer -------------------------------------------------------------------
     def _relay(self, frag: Fragment) -> None:
@@ -601,10 +671,15 @@ class EdgeNode(Node):
         target = self._target_node(p)
         if target is None or target == self.node_id or target in self._targets_down:
             return "local"  # never offload to a node known to be gone
+        via = parse_via(p)
+        if via is not None and (via == self.node_id or via in self._targets_down):
+            return "local"
         return p
 
     def _frames_key(self) -> str:
-        peer = parse_peer(self.mode)
+        peer, via = parse_peer(self.mode), parse_via(self.mode)
+        if via is not None and not self._via_direct:
+            return self.keys.peer_forward(self.node_id, via)
         return self.keys.frames(self.node_id) if peer is None else self.keys.peer_frames(self.node_id, peer)
 
     def _switch(self, want: str) -> None:
@@ -633,9 +708,13 @@ class EdgeNode(Node):
             self._durable = None
             self._session_ref = (self._last_frame, T_ref, start)
             self._target_lost.clear()
+            self._relay_lost.clear()
+            self._via_direct = False
             self.mode = target
         if self._target_node(target) in self._targets_down:
             self._target_lost.set()
+        if parse_via(target) in self._targets_down:
+            self._relay_lost.set()
         if self._last_frame is not None:
             ref = encode_frame(
                 self._last_frame,
@@ -682,6 +761,9 @@ class EdgeNode(Node):
                 return
             if time.time() >= deadline or self.stop.is_set():
                 break
+            if self._relay_lost.is_set() and not self._via_direct:
+                self._via_direct = True  # the relay died with our end: straight to the cloud
+                next_resend = 0.0
             if time.time() >= next_resend:
                 self._put_frame(payload)
                 next_resend = time.time() + END_RESEND_S
@@ -819,7 +901,21 @@ class EdgeNode(Node):
 
     def _put_frame(self, payload: bytes) -> float:
         key = self._frames_key()
-        return self._put(key, self._seal(key, payload), lan=self.mode != "cloud")
+        return self._put(key, self._seal(key, payload), lan=self.mode != "cloud" and not self._via_direct)
+
+    def _close_via_direct(self) -> None:
+        """The peer relaying our frames to the cloud is gone, the cloud is not: its session
+        there is closed over our own uplink, like any switch back to local. The cloud answers
+        with how many packets it took in (those the peer forwarded before it died), and the
+        rest are re-processed here (``_end_offload``): the cloud's open fragment is flushed
+        first, so nothing it still fuses can clash with the fragments numbered on here."""
+        self.log.warning(
+            "relaying peer %s lost: closing offload session %d with the cloud directly",
+            parse_via(self.mode),
+            self.offload_session,
+        )
+        self._via_direct = True
+        self._switch("local")
 
     def _offload(self, frame: Any) -> None:
         t0, c0 = time.perf_counter(), time.thread_time()
@@ -841,8 +937,10 @@ class EdgeNode(Node):
         self.offload_frame_bytes = float(len(payload))  # measured on the wire, not estimated
         self._offload_seq += 1
         self.frames_offloaded += 1
-        if self.mode != "cloud":
+        if parse_peer(self.mode) is not None:
             self.frames_to_peer += 1
+        elif parse_via(self.mode) is not None:
+            self.frames_via_peer += 1
         self.offload_ms.append(t_encode_ms)
         self.offload_encode_ms = t_encode_ms
         self.frame_latency_ms.append(t_encode_ms + t_tx_ms)
@@ -973,14 +1071,17 @@ class EdgeNode(Node):
             s.declare_subscriber(self.keys.peer_done_for(self.node_id), self._on_ack),
             s.declare_subscriber(self.keys.decision(self.node_id), self._on_decision),
             s.declare_subscriber(self.keys.peer_frames_for(self.node_id), self._on_peer_frames),
+            s.declare_subscriber(self.keys.peer_forward_for(self.node_id), self._on_peer_forward),
             s.liveliness().declare_subscriber(self.keys.alive_all(), self._on_liveliness),
         ]
+        forwarder = threading.Thread(target=self._forward_loop, daemon=True, name=f"{self.node_id}-forward")
+        forwarder.start()
         self.t_run_start = time.time()
         for shaper in (self.shaper, self.lan_shaper):
             if shaper is not None:
                 shaper.start()
-        if not self.settings.edge.serve_only:
-            self._probe_links()
+        # A peer that only serves measures its uplink too: it may forward frames to the cloud.
+        self._probe_links()
         head = self._stored_head()
         self.every(self.settings.telemetry_interval_s, self._telemetry)
         self.every(min(0.5, self.settings.edge.ack_timeout_s / 2), self._resend_due)
@@ -1015,6 +1116,8 @@ class EdgeNode(Node):
                 self._telemetry()  # a first measurement for the scheduler, before the periodic one
                 if self.frames_done == 2 and self.settings.edge.follow_scheduler:
                     self._first_decision.wait(FIRST_DECISION_WAIT_S)
+            if self.mode != "local" and self._relay_lost.is_set() and not self._via_direct:
+                self._close_via_direct()
             why = self._target_gone() if self.mode != "local" else None
             if why is not None:
                 t0 = time.time()
@@ -1079,6 +1182,7 @@ class EdgeNode(Node):
             self._serve_peers(wait_s=0.1)
         for sub in subs:
             sub.undeclare()
+        forwarder.join(2.0)
 
     def stats(self) -> dict[str, Any]:
         st = self.pipeline.stats
@@ -1089,7 +1193,7 @@ class EdgeNode(Node):
         # services.offload_worker). The wall figure (throttle stalls included) is kept beside.
         t_exec_wall_s = (sum(self.local_ms) + sum(self.offload_ms) + sum(self.peer_ms)) / 1e3 + self.seal_s
         # (Not capped at wall_s: an idle peer's own run ends at once, its serving goes on after.)
-        t_exec_s = self.exec_cpu_s
+        t_exec_s = self.exec_cpu_s + self.forward_cpu_s
         t_idle_s = max(0.0, wall_s - t_exec_s)
         d = self.device
         energy_j = d.p_idle_w * t_idle_s + d.p_active_w * t_exec_s + d.radio_j_per_byte * self.bytes_sent
@@ -1120,6 +1224,9 @@ class EdgeNode(Node):
             "fragments_remote": self.fragments_remote,
             "frames_offloaded": self.frames_offloaded,
             "frames_to_peer": self.frames_to_peer,
+            "frames_via_peer": self.frames_via_peer,
+            "frames_forwarded": self.frames_forwarded,
+            "forward_bytes": self.forward_bytes,
             "mode": self.mode,
             "placement_switches": self.switches,
             "offload_errors": self.offload_errors,

@@ -62,6 +62,7 @@ class SchedulerNode(Node):
             stale_after_s=ss.stale_after_s,
             hysteresis=ss.hysteresis,
             min_dwell_s=ss.min_dwell_s,
+            relays=ss.relays,
         )
         self.limits = settings.limits()
         self._profiles: dict[str, DeviceProfile] = {}
@@ -172,6 +173,8 @@ class SchedulerNode(Node):
             link_rate_bps=tel.lan_rate_bps or 1e9,
             t_exec_s_per_frame=frame_s,
             unix_s=tel.unix_s,
+            # What it can forward frames to the cloud over (cloud-via:<id>): measured, or none.
+            uplink_bps=tel.link_rate_bps or None,
         )
 
     @staticmethod
@@ -284,14 +287,18 @@ class SchedulerNode(Node):
             self.decisions_published += 1
 
     def _publish_fixed(self, placement: str, now: float) -> None:
-        """The configured placement for every edge heard from; ``peer:<id>`` only once that
-        peer's telemetry shows it is up (its subscriptions are declared before it reports), and
-        ``local`` for the peer itself, so that no frame is sent to a peer not yet listening."""
+        """The configured placement for every edge heard from; ``peer:<id>`` (or
+        ``cloud-via:<id>``) only once that peer's telemetry shows it is up (its subscriptions are
+        declared before it reports), and ``local`` for the peer itself, so that no frame is sent
+        to a peer not yet listening."""
         assert self.session is not None
         with self._lock:
             edges = list(self.policy.edges)
             heard = set(self.policy.targets)  # every edge that reports is a peer target
-        peer = placement[len("peer:") :] if placement.startswith("peer:") else None
+        peer = None
+        for prefix in ("peer:", "cloud-via:"):
+            if placement.startswith(prefix):
+                peer = placement[len(prefix) :]
         for eid in edges:
             effective = placement
             if peer is not None and (peer == eid or peer not in heard):

@@ -19,9 +19,11 @@ what the router forwards to the peer, so each grant below has both halves:
 - an edge ``E`` may put only ``<site>/edge/E/**`` (fragments, frames) and ``<site>/telemetry/E``,
   declare only its ``status/E`` queryable and ``alive/E`` token, and subscribe to (and be sent)
   only ``decision/E``, acks (``ack/*``: a peer relays fragments of other edges and needs their
-  acks), frames offloaded to it (``edge/*/peer/E/frames``) and its peers' session-closed
-  messages (``edge/*/peer/E/done``); a peer publishes relayed fragments under its own key
-  (``edge/E/relay/<origin>/fragment/<seq>``), so the put rule stays "own keys only";
+  acks), frames offloaded to it (``edge/*/peer/E/frames``), frames it forwards to the cloud
+  for another edge (``edge/*/peer/E/forward``, placement ``cloud-via:E``) and its peers'
+  session-closed messages (``edge/*/peer/E/done``); a peer publishes relayed fragments and
+  forwarded frames under its own key (``edge/E/relay/<origin>/fragment/<seq>``,
+  ``edge/E/relay/<origin>/frames``), so the put rule stays "own keys only";
 - only the scheduler puts ``decision/*`` (and it reads every ``telemetry/*``);
 - only the cloud puts ``ack/*`` and ``mesh`` and serves the ``mesh`` and ``control/<cloud>/*``
   queryables (it reads every ``edge/**``);
@@ -179,12 +181,14 @@ def access_control(
     def edge_reads(e: str) -> list[str]:
         """An edge's decisions; as a peer (placement ``peer:<e>``), the frames offloaded to it and
         the acks of the origins whose fragments it relays (``ack/*``: acks carry only ids and
-        sequence numbers); as an origin, its peers' session-closed messages."""
+        sequence numbers), and (placement ``cloud-via:<e>``) the frames it forwards to the cloud;
+        as an origin, its peers' session-closed messages."""
         return [
             f"{P}/decision/{e}",
             f"{P}/ack/{e}",
             f"{P}/ack/*",
             f"{P}/edge/*/peer/{e}/frames",
+            f"{P}/edge/*/peer/{e}/forward",
             f"{P}/edge/*/peer/{e}/done",
         ]
 

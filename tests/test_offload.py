@@ -160,6 +160,7 @@ class FakeCloud:
         self.workers = OffloadWorkers(params, self._own, logging.getLogger("fake-cloud"))
         bus.subs.append((zenoh.KeyExpr(keys.fragments_all()), self._on_fragment))
         bus.subs.append((zenoh.KeyExpr(keys.frames_all()), self._on_frames))
+        bus.subs.append((zenoh.KeyExpr(keys.relay_frames_all()), self._on_frames))  # via a peer
         self._thread = threading.Thread(target=self._loop, daemon=True)
         self._thread.start()
 
@@ -216,6 +217,30 @@ class FakeCloud:
         self._q.put(None)
 
 
+class FakeRelay:
+    """A peer forwarding an origin's frames to the cloud (placement ``cloud-via:<peer>``), that
+    hangs after forwarding ``forward`` frame packets (it forwards nothing more: what it held is
+    lost) and whose liveliness token goes after it has swallowed ``drops`` more messages."""
+
+    def __init__(self, bus: FakeBus, keys: Keys, peer_id: str, forward: int, drops: int) -> None:
+        self.bus, self.keys, self.peer_id = bus, keys, peer_id
+        self.forward, self.drops = forward, drops
+        self.forwarded = self.dropped = 0
+        bus.subs.append((zenoh.KeyExpr(keys.peer_forward_for(peer_id)), self._on_forward))
+
+    def _on_forward(self, sample: _Sample) -> None:
+        data = sample.payload.to_bytes()
+        if self.forwarded >= self.forward:
+            self.dropped += 1
+            if self.dropped == self.drops:
+                self.bus.liveliness_change(self.keys.alive(self.peer_id), alive=False)
+            return
+        msg = decode(data, (FramePacket, OffloadEnd))
+        origin = msg.meta.edge_id if isinstance(msg, FramePacket) else msg.edge_id
+        self.forwarded += isinstance(msg, FramePacket)
+        self.bus.deliver(self.keys.relay_frames(self.peer_id, origin), data)
+
+
 SMALL_FRAMES = 36
 
 
@@ -237,6 +262,7 @@ def _run_edge(
     lose_packets: range = range(0),
     cut_after_packets: int | None = None,
     realtime: bool = False,
+    relay: tuple[int, int] | None = None,
 ) -> tuple[EdgeNode, FakeCloud]:
     s = Settings()
     s.edge.realtime = realtime
@@ -248,6 +274,9 @@ def _run_edge(
     cloud = FakeCloud(bus, Keys(s.site), s.edge.params, kill_after_packets, lose_packets, cut_after_packets)
     edge = EdgeNode(s)
     edge.placement = "cloud"  # as if the scheduler said so (no decision time: never stale)
+    if relay is not None:  # (frame packets it forwards, messages it swallows before its token goes)
+        FakeRelay(bus, Keys(s.site), "p1", *relay)
+        edge.placement = "cloud-via:p1"
     edge.session = FakeSession(bus)  # type: ignore[assignment]
     runner = threading.Thread(target=edge.main_loop, daemon=True)
     runner.start()
@@ -288,6 +317,23 @@ def test_offloaded_stream_ends_with_the_edges_own_final_fragment(small_scene: Pa
     st = edge.stats()
     assert st["frames_offloaded"] == SMALL_FRAMES - 1
     assert st["offload_fallbacks"] == 0 and st["fragments_unacked"] == 0
+
+
+@pytest.mark.parametrize("forward,drops", [(7, 2), (SMALL_FRAMES - 3, 3)])
+def test_relaying_peer_dies_the_session_is_closed_with_the_cloud_directly(
+    small_scene: Path, tmp_path: Path, forward: int, drops: int
+) -> None:
+    """cloud-via:p1, and p1 hangs after forwarding ``forward`` frames, then its token goes: the
+    edge closes the session with the cloud over its own uplink (the cloud flushes what it took
+    in and says how much that was) and re-processes the two frames p1 swallowed; with
+    ``SMALL_FRAMES - 3`` the token goes with the session's end, which is re-sent directly."""
+    edge, cloud = _run_edge(small_scene, tmp_path, kill_after_packets=None, relay=(forward, drops))
+    _check_stream(cloud, SMALL_FRAMES)
+    st = edge.stats()
+    assert st["frames_via_peer"] == forward + 2 and st["frames_to_peer"] == 0
+    assert st["offload_fallbacks"] == 1 and st["frames_replayed"] == 2
+    assert st["fragments_unacked"] == 0 and st["mode"] == "local"
+    assert edge.placement == "cloud-via:p1" and edge._wanted_mode() == "local"  # p1 is gone
 
 
 @pytest.mark.parametrize("kill_after", [7, SMALL_FRAMES - 2])

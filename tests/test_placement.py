@@ -7,6 +7,7 @@ to the cloud; the cloud's trajectory must hold every frame once.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -123,6 +124,17 @@ def test_peer_keys_and_relay_key_round_trip() -> None:
     with pytest.raises(BadKey):
         k.peer_frames("e0", "e/1")
     assert edge_id_from_key(k.frames("e0")) == "e0"
+    # cloud-via:<peer>: the origin hands frames to the peer under its own keys, the peer puts
+    # them on under its own; neither matches the cloud's edge/*/frames nor a peer's frames.
+    assert k.peer_forward("e0", "e1") == "edgerecon/v1/s1/edge/e0/peer/e1/forward"
+    assert k.peer_forward_for("e1") == "edgerecon/v1/s1/edge/*/peer/e1/forward"
+    assert k.relay_frames("e1", "e0") == "edgerecon/v1/s1/edge/e1/relay/e0/frames"
+    assert k.relay_frames_all() == "edgerecon/v1/s1/edge/*/relay/*/frames"
+    for bad in (("e0", "e*"), ("e/0", "e1")):
+        with pytest.raises(BadKey):
+            k.peer_forward(*bad)
+        with pytest.raises(BadKey):
+            k.relay_frames(*bad)
 
 
 def test_acl_lets_a_peer_read_frames_for_it_but_publish_only_its_own_keys() -> None:
@@ -133,6 +145,7 @@ def test_acl_lets_a_peer_read_frames_for_it_but_publish_only_its_own_keys() -> N
     sub = rules["edge1-sub-in"]["key_exprs"]
     assert f"{P}/edge/*/peer/edge1/frames" in sub and f"{P}/edge/*/peer/edge1/done" in sub
     assert f"{P}/edge/*/peer/edge0/frames" not in sub  # not another peer's frames
+    assert f"{P}/edge/*/peer/edge1/forward" in sub and f"{P}/edge/*/peer/edge0/forward" not in sub
     assert f"{P}/decision/edge1" in sub and f"{P}/decision/edge0" not in sub
 
 
@@ -163,6 +176,8 @@ def test_bench_settings_and_targets() -> None:
     assert "link_rate_schedule" not in s.run.edge_overrides["edge1"]
     assert s.run.edge_overrides["edge1"]["link_rate_limit_bps"] == 100e6
     assert settings_for(sc, "peer", 120).scheduler.fixed_placement == "peer:edge1"
+    assert settings_for(sc, "cloud-via-peer", 120).scheduler.fixed_placement == "cloud-via:edge1"
+    assert sc.references == ("cloud-via-peer",) and not SCENARIOS["weak-edge-fast-link"].references
     with pytest.raises(PlacementBenchError):
         settings_for(sc, "nowhere", 120)
     rows = [
@@ -178,6 +193,65 @@ def test_bench_settings_and_targets() -> None:
     assert t["best_fixed"] == "cloud" and t["edp_ratio_to_best"] == pytest.approx(8.2 / 8.0)
     assert t["edp_ratio_to_worst"] == pytest.approx(8.2 / 30.0) and t["met"]
     assert not targets(rows, static=False)["met"]  # 1.025 > 0.7
+
+
+def test_repeats_interleave_the_placements_and_keep_the_median_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import bench.placement as bp
+
+    calls: list[tuple[str, Path]] = []
+    edps = {
+        "local": [9.0, 3.0, 5.0],
+        "peer": [6.0, 5.0],
+        "cloud": [2.0, 2.5, 1.0],
+        "scheduled": [2.2, 1.9, 2.1],
+    }
+    fail_peer_once = {"left": 1}
+
+    def fake_run_local(settings: Any, scene: str, run_dir: Path, n_edges: int) -> dict[str, Any]:
+        placement = run_dir.name if run_dir.name in edps else run_dir.parent.name  # .../run<k>
+        calls.append((placement, run_dir))
+        if placement == "peer" and fail_peer_once["left"]:
+            fail_peer_once["left"] = 0
+            raise bp.RunError("an emulated node died")
+        return {"placement": placement}
+
+    def fake_row(report: dict[str, Any], placement: str, cameras: list[str]) -> Any:
+        edp = edps[placement].pop(0)
+        row = {k: None for k in ROW_KEYS} | {
+            "placement": placement,
+            "edp_js": edp,
+            "energy_j": edp,
+            "fscore": 0.9,
+        }
+        return bp._Run(row, {"placement": placement, "seconds": 1.0, "energy_by_node_j": {}})
+
+    monkeypatch.setattr(bp, "run_local", fake_run_local)
+    monkeypatch.setattr(bp, "row_from_report", fake_row)
+    monkeypatch.setattr(bp, "scene_dir", lambda *a: tmp_path)
+    entry, details = bp.run_scenario(TINY, tmp_path, repeats=3)
+    # Interleaved: every placement once per round, each run in a folder of its own.
+    assert [c[0] for c in calls] == list(bp.PLACEMENTS) * 3
+    assert calls[4][1] == tmp_path / "tiny-peer" / "local" / "run2"
+    by = {r["placement"]: r["edp_js"] for r in entry["rows"]}
+    # Medians: local of 9, 3, 5 → 5; peer failed once, of 6, 5 → the lower, 5; cloud 2; scheduled 2.1.
+    assert by == {"local": 5.0, "peer": 5.0, "cloud": 2.0, "scheduled": 2.1}
+    peer = next(d for d in details["runs"] if d["placement"] == "peer")
+    assert peer["median_of"] == 2 and peer["failed_runs"] == 1 and "error" in peer["repeats"][0]
+    assert [r["edp_js"] for r in peer["repeats"][1:]] == [6.0, 5.0]
+    assert details["targets"]["edp_ratio_to_best"] == pytest.approx(2.1 / 2.0)
+    with pytest.raises(PlacementBenchError, match="repeats"):
+        bp.run_scenario(TINY, tmp_path, repeats=0)
+    # A scenario's reference run comes after the four, in the details and not in the rows.
+    calls.clear()
+    edps.update({p: [3.0] for p in bp.PLACEMENTS} | {"cloud-via-peer": [1.5]})
+    with_ref = dataclasses.replace(TINY, references=("cloud-via-peer",))
+    entry, details = bp.run_scenario(with_ref, tmp_path / "ref")
+    assert [c[0] for c in calls] == [*bp.PLACEMENTS, "cloud-via-peer"]
+    assert [r["placement"] for r in entry["rows"]] == list(bp.PLACEMENTS)
+    assert [d["placement"] for d in details["references"]] == ["cloud-via-peer"]
+    assert details["references"][0]["row"]["edp_js"] == 1.5 and details["targets"]["edp_ratio_to_best"] == 1.0
 
 
 TINY = Scenario(
@@ -222,6 +296,51 @@ def test_peer_placement_end_to_end_and_bench_json(tmp_path: Path) -> None:
     assert len(ts) == 30 and len(np.unique(ts)) == 30  # every frame once, across the switch
     edges = (run / "trajectory_edges.txt").read_text().split()
     assert set(edges) == {"edge0"}  # fused by the peer, but in the origin's stream
+
+
+TINY_VIA = Scenario(
+    "tiny-via",
+    "a camera whose uplink is 1 Mbit/s sends its frames to the cloud over an idle peer's 50 Mbit/s "
+    "uplink, reached over a 50 Mbit/s local network (test)",
+    (
+        EdgeSpec("raspberry-pi-5", link_bps=1e6, lan_bps=50e6),
+        EdgeSpec("bench-host", link_bps=50e6, camera=False),
+    ),
+    peer="edge1",
+    frames=30,
+)
+
+
+def test_cloud_via_peer_end_to_end_sealed(tmp_path: Path) -> None:
+    """cloud-via:<peer>: frames cross the local network to the peer, which opens them, checks
+    whose they are and seals them again for its own relay key, and forwards them over its own
+    uplink to the cloud's offload worker; the stream is the origin's, every frame once."""
+    from bench.placement import scene_dir
+    from services.orchestrator import run_local
+
+    s = settings_for(TINY_VIA, "cloud-via-peer", TINY_VIA.frames)
+    s.run.seal = True
+    scene = scene_dir(TINY_VIA, TINY_VIA.frames, tmp_path / "scenes")
+    report = run_local(s, str(scene), tmp_path / "run", n_edges=2)
+    e0, e1, cloud = report["per_edge"]["edge0"], report["per_edge"]["edge1"], report["cloud"]
+    assert cloud["sealing"] is True and cloud["payloads_unauthenticated"] == 0
+    assert e0["frames_via_peer"] == e0["frames_offloaded"] > 15 and e0["frames_to_peer"] == 0
+    assert e0["offload_errors"] == 0 and e0["offload_fallbacks"] == 0
+    assert e1["peer_frames_served"] == 0 and e1["relayed_fragments"] == 0  # forwarded, not fused
+    # Every frame the camera sent via the peer reached the cloud through it (plus the session's
+    # reference frame and its end, which take the same way).
+    assert cloud["frames_offloaded_via_peer"] >= e0["frames_via_peer"]
+    assert e1["frames_forwarded"] >= cloud["frames_offloaded_via_peer"]
+    assert cloud["fragments_fused"] == cloud["fragments_stored"] == e0["fragments"]
+    # A fragment the camera fused itself can outlast its ack timeout on the 1 Mbit/s uplink and be
+    # re-sent: acknowledged as a duplicate, never fused twice.
+    assert cloud["fragments_duplicate"] <= e0["resends"]
+    # Only the reference frame and the fragments the camera fused itself used its own 1 Mbit/s
+    # uplink: the frames went over the local network (its measured rate is the LAN's).
+    assert e0["lan_rate_bps"] > 10e6
+    ts = np.loadtxt(tmp_path / "run" / "trajectory.txt")[:, 0]
+    assert len(ts) == 30 and len(np.unique(ts)) == 30
+    assert report["accuracy"]["ate_rmse_m"] < 0.05
 
 
 def test_realtime_edge_drops_frames_when_behind(tmp_path: Path) -> None:

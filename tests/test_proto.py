@@ -644,9 +644,9 @@ def test_other_model_checks() -> None:
         with pytest.raises(ValidationError):
             Telemetry(**{**tele, field: value})
     dec = all_messages()[5].model_dump()
-    for placement in ("local", "cloud", "peer:edge_9"):
+    for placement in ("local", "cloud", "peer:edge_9", "cloud-via:edge_9"):
         assert Decision(**{**dec, "placement": placement}).placement == placement
-    for placement in ("Local", "peer:a/b", "cloud ", "peer:" + "x" * 65):
+    for placement in ("Local", "peer:a/b", "cloud ", "peer:" + "x" * 65, "cloud-via:", "via:edge_9"):
         with pytest.raises(ValidationError):
             Decision(**{**dec, "placement": placement})
     with pytest.raises(ValidationError):

@@ -384,6 +384,95 @@ def test_evaluate_cloud_hand_computed() -> None:
     assert option.target_id == "c"
 
 
+def test_evaluate_cloud_via_peer_hand_computed() -> None:
+    # The edge's uplink is 2 Mbit/s (50 kB frames: 0.2 s, two frame periods: the cloud direct
+    # does not keep up); its local network 100 Mbit/s; the peer's uplink 50 Mbit/s.
+    # Hop 1: min(100e6, peer's LAN 1e9) = 100e6 → 8·50 000 / 100e6 = 0.004 s.
+    # Hop 2: min(peer uplink 50e6, cloud 1e9) = 50e6 → 8·50 000 / 50e6 = 0.008 s.
+    # L = 0.004 + 0.005 (encode) + 0.01 (cloud) + 0.008 + 0.02 (rtt) = 0.047 s.
+    # Edge: as for the cloud, 0.115 J. Target: the cloud's 1.00005 J plus the peer's radio for
+    # receiving and sending: 2·1e-7·50 000 = 0.01 J → 1.01005 J. C = 0.047 + 0.115 + 1.01005.
+    edge = make_edge(link_rate_bps=2e6, lan_rate_bps=100e6)
+    peer = make_target("p1", "peer", profile=EDGE_PROFILE, uplink_bps=50e6)
+    cloud = make_target()
+    assert not evaluate_option(edge, CLOUD, cloud, Weights()).feasible
+    option = evaluate_option(edge, "cloud-via:p1", cloud, Weights(), relay=peer)
+    assert option.latency_s == pytest.approx(0.047)
+    assert option.edge_energy_j == pytest.approx(0.115)
+    assert option.target_energy_j == pytest.approx(1.01005)
+    assert option.cost == pytest.approx(0.047 + 0.115 + 1.01005)
+    assert option.feasible and option.bottleneck_s == pytest.approx(0.01)  # the cloud's compute
+    assert option.target_id == "c" and option.relay_id == "p1"  # the cloud's capacity is used
+    # The peer's uplink as the bottleneck: at 2 Mbit/s it is the 0.2 s stage.
+    slow = evaluate_option(
+        edge, "cloud-via:p1", cloud, Weights(), relay=dataclasses.replace(peer, uplink_bps=2e6)
+    )
+    assert not slow.feasible and slow.bottleneck_s == pytest.approx(0.2) and "peer uplink" in slow.reason
+
+
+def test_cloud_via_peer_offered_only_with_a_local_network_and_a_measured_peer_uplink() -> None:
+    cloud = make_target()
+    peer = make_target("p1", "peer", profile=EDGE_PROFILE, uplink_bps=50e6)
+    mute = make_target("p2", "peer", profile=EDGE_PROFILE)  # no uplink measured
+    itself = make_target("e1", "peer", profile=EDGE_PROFILE, uplink_bps=50e6)
+    lan_edge = make_edge(lan_rate_bps=100e6)
+    names = [o.placement for o in options_for(lan_edge, [cloud, peer, mute, itself], Weights())]
+    assert names == [LOCAL, CLOUD, "peer:p1", "peer:p2", "cloud-via:p1"]
+    assert "cloud-via:p1" not in [o.placement for o in options_for(make_edge(), [cloud, peer], Weights())]
+    no_relays = options_for(lan_edge, [cloud, peer], Weights(), relays=False)
+    assert [o.placement for o in no_relays] == [LOCAL, CLOUD, "peer:p1"]
+    assert [o.placement for o in options_for(lan_edge, [peer], Weights())] == [LOCAL, "peer:p1"]  # no cloud
+    assert parse_placement("cloud-via:p1") == ("via", "p1")
+    for bad in ("cloud-via:", "cloud-via:a/b"):
+        with pytest.raises(PolicyError):
+            parse_placement(bad)
+    with pytest.raises(PolicyError):  # no relay given
+        evaluate_option(lan_edge, "cloud-via:p1", cloud, Weights())
+    with pytest.raises(PolicyError):  # the relay is another peer than the placement names
+        evaluate_option(lan_edge, "cloud-via:p1", cloud, Weights(), relay=itself)
+    with pytest.raises(PolicyError):  # a relay without a measured uplink
+        evaluate_option(lan_edge, "cloud-via:p2", cloud, Weights(), relay=mute)
+    with pytest.raises(PolicyError):  # through itself
+        evaluate_option(lan_edge, "cloud-via:e1", cloud, Weights(), relay=itself)
+    with pytest.raises(PolicyError):  # the target must be the cloud
+        evaluate_option(lan_edge, "cloud-via:p1", peer, Weights(), relay=peer)
+    with pytest.raises(PolicyError):
+        make_target("p1", "peer", uplink_bps=0.0)
+
+
+def test_a_link_drop_moves_the_edge_to_the_cloud_via_its_peer() -> None:
+    # The camera's uplink falls from 100 to 1 Mbit/s (0.4 s a frame: a decisive change); its
+    # peer (a laptop-class device that could fuse the frames at 0.05 s each, 40 W) has its own
+    # 100 Mbit/s uplink. Before the drop the cloud direct is cheapest (no second hop); after it,
+    # the cloud through the peer (the peer's radio, not its compute), neither local nor the
+    # peer's fusion.
+    laptop = toy_edge_profile(
+        name="toy-laptop",
+        p_active_w=40.0,
+        p_idle_w=5.0,
+        dvfs_levels=[{"frequency_hz": 2e9, "voltage_v": 1.0, "p_active_w": 40.0}],
+        c_eff_f=1.75e-8,  # 1.75e-8·1²·2e9 = 35 W = 40 − 5
+    )
+    sched = Scheduler(stale_after_s=100.0)
+    sched.update_target(make_target())
+    peer = make_target(
+        "p1",
+        "peer",
+        profile=laptop,
+        load_fps=0.0,
+        t_exec_s_per_frame=0.05,
+        link_rate_bps=1e9,
+        uplink_bps=100e6,
+    )
+    sched.update_target(peer)
+    sched.update_edge(make_edge(link_rate_bps=100e6, lan_rate_bps=100e6, t_exec_local_s=0.2))
+    assert sched.decide(100.0)["e1"].placement == CLOUD
+    sched.update_edge(make_edge(link_rate_bps=1e6, lan_rate_bps=100e6, t_exec_local_s=0.2, unix_s=100.5))
+    decision = sched.decide(100.5)["e1"]
+    assert decision.placement == "cloud-via:p1", decision.reason
+    assert decision.costs_by_option["cloud-via:p1"] < decision.costs_by_option["peer:p1"]
+
+
 def test_low_battery_boosts_edge_energy_only() -> None:
     weights = Weights(alpha=1.0, beta=1.0, battery_beta_boost=4.0)
     low = make_edge(battery_pct=10.0)
@@ -556,20 +645,47 @@ def check_capacity(edges, targets, result) -> None:
         assert fps <= spare[target_id] + 1e-9, (target_id, fps, spare[target_id])
 
 
+def assign_and_check_against_brute_force(edges, targets, weights) -> dict:
+    result = assign(edges, targets, weights)
+    check_capacity(edges, targets, result)
+    n_infeasible, total = brute_force(edges, targets, weights)
+    assert sum(not o.feasible for o in result.values()) == n_infeasible
+    assert sum(o.cost for o in result.values()) == pytest.approx(total, rel=1e-9, abs=1e-12)
+    return result
+
+
 def test_assign_matches_brute_force_on_random_cases() -> None:
     rng = random.Random(20240611)
     weights = Weights(alpha=2.0, beta=1.0)
     offloaded = 0
     for _ in range(60):
         edges, targets = random_case(rng, rng.randint(1, 5), rng.randint(0, 2))
-        result = assign(edges, targets, weights)
-        check_capacity(edges, targets, result)
-        n_infeasible, total = brute_force(edges, targets, weights)
-        assert sum(not o.feasible for o in result.values()) == n_infeasible
-        assert sum(o.cost for o in result.values()) == pytest.approx(total, rel=1e-9, abs=1e-12)
+        result = assign_and_check_against_brute_force(edges, targets, weights)
         offloaded += sum(o.target_id is not None for o in result.values())
     # The cases must exercise offloading, or the comparison proves little.
     assert offloaded > 20
+
+
+def test_assign_matches_brute_force_with_cloud_via_peer_options() -> None:
+    # The same comparison with local networks and peer uplinks, so that cloud-via:<peer> is
+    # among the options (it uses the cloud's capacity).
+    rng = random.Random(20261221)
+    weights = Weights(alpha=2.0, beta=1.0)
+    via = 0
+    for _ in range(40):
+        edges, targets = random_case(rng, rng.randint(1, 4), rng.randint(1, 2))
+        # Slow uplinks (0.5-3 Mbit/s), fast local networks: the route through a peer matters.
+        edges = [
+            dataclasses.replace(e, link_rate_bps=rng.uniform(5e5, 3e6), lan_rate_bps=rng.uniform(5e7, 2e8))
+            for e in edges
+        ]
+        targets = [
+            dataclasses.replace(t, uplink_bps=rng.uniform(5e6, 1e8)) if t.kind == "peer" else t
+            for t in targets
+        ]
+        result = assign_and_check_against_brute_force(edges, targets, weights)
+        via += sum(o.placement.startswith("cloud-via:") for o in result.values())
+    assert via > 5
 
 
 def test_greedy_respects_capacity_and_is_near_exact() -> None:
