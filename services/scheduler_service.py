@@ -32,7 +32,8 @@ HEARTBEAT_S = 2.0
 # Until an edge has measured a real transfer, assume a modest Wi-Fi link rather than none.
 DEFAULT_LINK_BPS = 50e6
 # Compressed bytes of one offloaded 640x480 frame (JPEG colour + PNG depth), measured on the
-# 7-Scenes data; scaled by pixel count when the edge reports its resolution.
+# 7-Scenes data; only until the edge reports its own measured size (it measures it on its first
+# frame, whatever its placement).
 DEFAULT_FRAME_BYTES = 400_000.0
 # A frame's share of its fragment's bytes, against its compressed frame, until the edge has
 # measured it: fragments carry whole TSDF blocks with colour, so at 160x120 and 2 cm they cost
