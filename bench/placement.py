@@ -348,8 +348,9 @@ def run_scenario(
 
     ``repeats`` > 1: every placement is run that many times, interleaved (local, peer, cloud,
     scheduled, local, ...: a slow spell of the shared host falls on every placement alike), and
-    each row is the run with the median EDP (the lower median for an even count); the details
-    keep every run's EDP, energy and makespan (``repeats``).
+    each row is the run with the median EDP (the lower median for an even count), a failed run
+    ranking above every EDP (when the median falls on a failure the row is a failure); the
+    details keep every run's EDP, energy and makespan (``repeats``).
     """
     console = console or Console(stderr=True)
     n = frames or scenario.frames
@@ -381,14 +382,22 @@ def run_scenario(
     for placement in order:
         ok = sorted((r for r in done[placement] if isinstance(r, _Run)), key=lambda r: r.row["edp_js"])
         errors = [r for r in done[placement] if isinstance(r, str)]
-        if not ok:
+        k_median = (len(done[placement]) - 1) // 2  # failures rank last
+        if k_median >= len(ok):
             rows.append({k: (placement if k == "placement" else None) for k in ROW_KEYS})
-            details.append({"placement": placement, "error": errors[0], "energy_by_node_j": {}})
+            details.append(
+                {
+                    "placement": placement,
+                    "error": errors[0],
+                    "failed_runs": len(errors),
+                    "energy_by_node_j": {},
+                }
+            )
             continue
-        median = ok[(len(ok) - 1) // 2]
+        median = ok[k_median]
         median.details["row"] = median.row
         if repeats > 1:
-            median.details["median_of"] = len(ok)
+            median.details["median_of"] = len(done[placement])
             median.details["failed_runs"] = len(errors)
             median.details["repeats"] = [
                 {"edp_js": r.row["edp_js"], "energy_j": r.row["energy_j"], "seconds": r.details["seconds"]}

@@ -28,7 +28,8 @@ Per-frame model of one option (all energies modelled from device profiles, never
   ``D`` (forwarding is a copy, its compute is not modelled). Offered only to an edge that has
   measured a local network apart from its uplink, through a peer that has measured its uplink:
   without a separate local network the frames would cross the edge's own uplink anyway. It uses
-  the cloud's capacity; the peer's uplink is not shared out between several relaying edges.
+  the cloud's capacity; the peer's uplink is not shared out between several relaying edges, nor
+  with the peer's own offloaded frames (each option sees the peer's whole measured uplink).
 
 The cost is the seed's ``C = α·L + β·E`` with ``E = target_energy_j + k·edge_energy_j``, where
 ``k = battery_beta_boost`` when the edge's battery is below ``low_battery_pct`` and 1 otherwise:

@@ -787,6 +787,7 @@ class CloudNode(Node):
             "fragments_reloaded": self.reloaded,
             "frames_offloaded_received": self.workers.frames_received,
             "frames_offloaded_rejected": self.frames_rejected + self.workers.frames_rejected,
+            "frames_offloaded_stale": self.workers.stale_packets,
             "frames_offloaded_via_peer": self.frames_via_peer,
             "offload_frame_ms_p50": float(np.median(self.workers.frame_ms))
             if self.workers.frame_ms

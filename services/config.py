@@ -203,6 +203,15 @@ class SchedulerSection(BaseModel):
         # docker-compose passes ${FIXED_PLACEMENT:-} as an empty string when it is unset.
         return None if isinstance(v, str) and not v.strip() else v
 
+    @model_validator(mode="after")
+    def _peer_placement_needs_peers(self) -> SchedulerSection:
+        # The scheduler publishes peer:<id> / cloud-via:<id> only once it has heard that peer as
+        # a target, which it keeps only with peers on: otherwise every edge would stay local.
+        fixed = self.fixed_placement or ""
+        if fixed.startswith(("peer:", "cloud-via:")) and not self.peers:
+            raise ValueError(f"scheduler.fixed_placement {fixed!r} needs scheduler.peers true")
+        return self
+
 
 class SealingSection(BaseModel):
     """End-to-end sealing (ChaCha20-Poly1305, proto/sealing.py) of fragments and offloaded frames,

@@ -2,11 +2,12 @@
 
 Fragments are published with congestion control BLOCK (never dropped by Zenoh), kept in an
 outbox until the cloud acknowledges them, and re-sent when no ack arrives within
-``ack_timeout_s``. The edge follows the scheduler's decision for its key (``local``, ``cloud``
-or ``peer:<edge>``) and reports telemetry every ``telemetry_interval_s``.
+``ack_timeout_s``. The edge follows the scheduler's decision for its key (``local``, ``cloud``,
+``peer:<edge>`` or ``cloud-via:<edge>``) and reports telemetry every ``telemetry_interval_s``.
 
 As a peer, an edge also fuses frames that other edges offload to it (``services.offload_worker``,
-the cloud's code) and publishes the fragments under its own relay key for the origin's stream.
+the cloud's code) and publishes the fragments under its own relay key for the origin's stream,
+and forwards to the cloud, over its own uplink, the frames of an edge placed ``cloud-via:<it>``.
 
 Handovers that lose nothing:
 
@@ -318,7 +319,7 @@ class EdgeNode(Node):
         self._pace_offset_s = 0.0
         self.offload_frame_bytes: float | None = None
         self.offload_encode_ms: float | None = None
-        # Where the work runs now ("local", "cloud" or "peer:<id>"); the scheduler's wish is
+        # Where the work runs now ("local", "cloud", "peer:<id>" or "cloud-via:<id>"); the scheduler's wish is
         # ``placement``.
         self.mode = "local"
         self.offload_session = 0
@@ -370,9 +371,10 @@ class EdgeNode(Node):
             return payload
         t0, c0 = time.perf_counter(), time.thread_time()
         out = seal(payload, self.seal_key, key.encode())
-        self.seal_s += time.perf_counter() - t0
-        self.exec_cpu_s += (time.thread_time() - c0) / self.throttle.share
-        self.bytes_sealed += len(payload)
+        with self._lock:  # sealed on the main thread and the forwarding thread
+            self.seal_s += time.perf_counter() - t0
+            self.exec_cpu_s += (time.thread_time() - c0) / self.throttle.share
+            self.bytes_sealed += len(payload)
         return out
 
     def _unseal(self, key: str, data: bytes) -> bytes:
@@ -381,8 +383,9 @@ class EdgeNode(Node):
             return data
         t0, c0 = time.perf_counter(), time.thread_time()
         out = open_sealed(data, self.seal_key, key.encode())
-        self.seal_s += time.perf_counter() - t0
-        self.exec_cpu_s += (time.thread_time() - c0) / self.throttle.share
+        with self._lock:  # opened on Zenoh's callback threads
+            self.seal_s += time.perf_counter() - t0
+            self.exec_cpu_s += (time.thread_time() - c0) / self.throttle.share
         return out
 
     def _put(self, key: str, payload: bytes, *, lan: bool = False) -> float:
@@ -557,7 +560,14 @@ class EdgeNode(Node):
         if key != self.keys.peer_forward(origin, self.node_id) or origin == self.node_id:
             self.log.warning("refused frame to forward on %s: it says it is from %s", key, origin)
             return
-        self.forward_inbox.put(_Forward(origin, data, isinstance(msg, FramePacket)))  # blocks when full
+        item = _Forward(origin, data, isinstance(msg, FramePacket))
+        while not self.stop.is_set():  # blocks while full (back-pressure), but not past a stop
+            try:
+                self.forward_inbox.put(item, timeout=0.2)
+                return
+            except queue.Full:
+                continue
+        self.log.warning("stopping: a frame of %s to forward is dropped", origin)
 
     def _forward_loop(self) -> None:
         """The forwarding thread: every frame handed to us goes on to the cloud, in order, over
@@ -573,8 +583,8 @@ class EdgeNode(Node):
             c0 = time.thread_time()
             try:
                 self._put(key, payload)
-            except zenoh.ZError as e:  # the session closing under us at shutdown
-                self.log.warning("could not forward a frame of %s: %s", item.origin, e)
+            except Exception:  # (the session closing under us at shutdown): one frame, not the thread
+                self.log.exception("could not forward a frame of %s", item.origin)
                 continue
             with self._lock:
                 self.forward_cpu_s += (time.thread_time() - c0) / self.throttle.share
@@ -1024,7 +1034,7 @@ class EdgeNode(Node):
             profile=self.profile,
             unix_s=time.time(),
             cpu_load=min(64.0, cpu_load()),
-            queue_depth=len(self.outbox) + self.peer_inbox.qsize(),
+            queue_depth=len(self.outbox) + self.peer_inbox.qsize() + self.forward_inbox.qsize(),
             frames_behind=self._frames_behind(),
             exec_ms=exec_ms,
             link_rate_bps=self.link_rate_bps,

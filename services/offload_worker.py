@@ -79,6 +79,7 @@ class OffloadWorkers:
         self.sessions: dict[str, OffloadSession] = {}
         self.frames_received = 0
         self.frames_rejected = 0
+        self.stale_packets = 0  # packets of a session older than the one open for their origin
         self.frame_ms: list[float] = []  # wall ms per tracked-and-fused frame (latency)
         # The same and the wall ms per whole packet (decoding too), leaving out each session's
         # first WARMUP_PACKETS: a session's start (its pipeline made, the first step seeded from
@@ -151,6 +152,12 @@ class OffloadWorkers:
                     frame.color, frame.depth_m, pkt.T_edge_cam_ref, pipeline.next_seq, frame.index
                 )
                 return None
+        elif w is not None and pkt.session < w.session:
+            # A packet of an older session that arrives late (held up on the way, e.g. by a peer
+            # that forwarded it after its origin had moved on): it must not replace the session
+            # open now. Its frames were re-processed by the origin when it closed that session.
+            self.stale_packets += 1
+            return None
         elif w is None or w.session != pkt.session:
             # Its start (the reference frame, or the first frame's fragment number) never came:
             # where its fragments go is unknown, so none of its packets are taken in.

@@ -398,6 +398,28 @@ def test_a_session_whose_start_never_came_is_left_to_the_origin() -> None:
     assert done.packets_processed == 0 and done.frames_lost == 4 and done.T_edge_cam_last is None
 
 
+def test_a_late_packet_of_an_older_session_does_not_replace_the_open_one() -> None:
+    """A packet of session 2 that a relaying peer forwards after the origin has opened session 3
+    (a router flap hid the peer, the origin closed 2 with the cloud directly): it is counted as
+    stale and dropped, and session 3 goes on taking its packets."""
+    cfg = SyntheticConfig.from_preset("room", frames=6, laps=0.1, width=160, height=120, fps_hz=10.0)
+    from edge_node.offload import encode_frame
+
+    got: list[Fragment] = []
+    w = OffloadWorkers(EdgeParams(fragment_frames=2), got.append, logging.getLogger("t"))
+    frames = list(SyntheticSource(cfg))
+    assert w.handle(encode_frame(frames[0], "edge0", 0, session=3, fragment_seq_start=4)) is None
+    assert w.handle(encode_frame(frames[1], "edge0", 1, session=3)) is None
+    assert w.handle(encode_frame(frames[5], "edge0", 7, session=2)) is None  # late, older
+    assert w.stale_packets == 1 and w.sessions["edge0"].session == 3
+    assert not w.sessions["edge0"].broken
+    for i, frame in enumerate(frames[2:4], start=2):
+        w.handle(encode_frame(frame, "edge0", i, session=3))
+    done = w.handle(OffloadEnd(edge_id="edge0", session=3, frames_sent=4, end_of_stream=False))
+    assert done.packets_processed == 4 and done.frames_lost == 0
+    assert [f.seq for f in got] == [4, 5] and w.frames_received == 4
+
+
 def test_progress_names_the_packets_each_fragment_holds() -> None:
     cfg = SyntheticConfig.from_preset("room", frames=12, laps=0.2, width=160, height=120, fps_hz=10.0)
     from edge_node.offload import encode_frame

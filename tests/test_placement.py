@@ -149,6 +149,20 @@ def test_acl_lets_a_peer_read_frames_for_it_but_publish_only_its_own_keys() -> N
     assert f"{P}/decision/edge1" in sub and f"{P}/decision/edge0" not in sub
 
 
+def test_a_fixed_peer_or_via_placement_needs_peer_targets() -> None:
+    from pydantic import ValidationError
+
+    from services.config import SchedulerSection
+
+    for fixed in ("peer:edge1", "cloud-via:edge1"):
+        assert SchedulerSection(fixed_placement=fixed).fixed_placement == fixed
+        with pytest.raises(ValidationError, match=r"needs scheduler\.peers"):
+            SchedulerSection(fixed_placement=fixed, peers=False)
+    assert SchedulerSection(fixed_placement="cloud", peers=False).fixed_placement == "cloud"
+    with pytest.raises(ValidationError):
+        SchedulerSection(fixed_placement="cloud-via:")
+
+
 def test_edge_parts_and_overrides() -> None:
     assert edge_parts(10, 2, None) == [(0, 5), (5, 10)]
     assert edge_parts(10, 3, [6, 0, 4]) == [(0, 6), (6, 6), (6, 10)]
@@ -207,13 +221,13 @@ def test_repeats_interleave_the_placements_and_keep_the_median_run(
         "cloud": [2.0, 2.5, 1.0],
         "scheduled": [2.2, 1.9, 2.1],
     }
-    fail_peer_once = {"left": 1}
+    fails = {"peer": 1}  # failures still to come, by placement
 
     def fake_run_local(settings: Any, scene: str, run_dir: Path, n_edges: int) -> dict[str, Any]:
         placement = run_dir.name if run_dir.name in edps else run_dir.parent.name  # .../run<k>
         calls.append((placement, run_dir))
-        if placement == "peer" and fail_peer_once["left"]:
-            fail_peer_once["left"] = 0
+        if fails.get(placement):
+            fails[placement] -= 1
             raise bp.RunError("an emulated node died")
         return {"placement": placement}
 
@@ -235,14 +249,23 @@ def test_repeats_interleave_the_placements_and_keep_the_median_run(
     assert [c[0] for c in calls] == list(bp.PLACEMENTS) * 3
     assert calls[4][1] == tmp_path / "tiny-peer" / "local" / "run2"
     by = {r["placement"]: r["edp_js"] for r in entry["rows"]}
-    # Medians: local of 9, 3, 5 → 5; peer failed once, of 6, 5 → the lower, 5; cloud 2; scheduled 2.1.
-    assert by == {"local": 5.0, "peer": 5.0, "cloud": 2.0, "scheduled": 2.1}
+    # Medians: local of 9, 3, 5 → 5; peer of a failure, 6 and 5 (a failure ranks last) → 6;
+    # cloud 2; scheduled 2.1.
+    assert by == {"local": 5.0, "peer": 6.0, "cloud": 2.0, "scheduled": 2.1}
     peer = next(d for d in details["runs"] if d["placement"] == "peer")
-    assert peer["median_of"] == 2 and peer["failed_runs"] == 1 and "error" in peer["repeats"][0]
+    assert peer["median_of"] == 3 and peer["failed_runs"] == 1 and "error" in peer["repeats"][0]
     assert [r["edp_js"] for r in peer["repeats"][1:]] == [6.0, 5.0]
     assert details["targets"]["edp_ratio_to_best"] == pytest.approx(2.1 / 2.0)
     with pytest.raises(PlacementBenchError, match="repeats"):
         bp.run_scenario(TINY, tmp_path, repeats=0)
+    # Two failures of three: the median is a failure, so is the row (and the target is not judged).
+    calls.clear()
+    fails["cloud"] = 2
+    edps.update({p: [3.0] * 3 for p in bp.PLACEMENTS})
+    entry, details = bp.run_scenario(TINY, tmp_path / "two-failed", repeats=3)
+    assert next(r for r in entry["rows"] if r["placement"] == "cloud")["edp_js"] is None
+    cloud = next(d for d in details["runs"] if d["placement"] == "cloud")
+    assert cloud["failed_runs"] == 2 and "error" in cloud
     # A scenario's reference run comes after the four, in the details and not in the rows.
     calls.clear()
     edps.update({p: [3.0] for p in bp.PLACEMENTS} | {"cloud-via-peer": [1.5]})
