@@ -337,10 +337,9 @@ class EdgeNode(Node):
         self._durable: tuple[int, int, np.ndarray] | None = None  # (packets before, next seq, T)
         self._targets_down: set[str] = set()
         self._target_lost = threading.Event()
-        # cloud-via:<peer>: the relaying peer went away (the cloud did not), so the session is
-        # closed with the cloud directly, over our own uplink (``_via_direct``).
+        # cloud-via:<peer>: the relaying peer went away (the cloud did not); from then on the
+        # session's messages go to the cloud directly, over our own uplink (``_relayed``).
         self._relay_lost = threading.Event()
-        self._via_direct = False
         self.frames_replayed = 0
         self.offload_fallbacks = 0
         self.fragments_remote = 0
@@ -533,33 +532,37 @@ class EdgeNode(Node):
             self.log.info("scheduler decision: %s (%s)", d.placement, d.reason)
         self.placement = d.placement
 
-    def _on_peer_frames(self, sample: zenoh.Sample) -> None:
+    def _origin_message(
+        self, sample: zenoh.Sample, key_of: Callable[[str], str], what: str
+    ) -> tuple[FramePacket | OffloadEnd, bytes, str] | None:
+        """An offload message another edge sent us, opened and checked: it must be on the key
+        ``key_of(origin)`` of the origin it names, and not from us. (message, bytes, origin)."""
         key = str(sample.key_expr)
         try:
             data = self._unseal(key, sample.payload.to_bytes())
             msg = decode(data, (FramePacket, OffloadEnd), limits=self.limits)
         except ProtoError as e:
-            self.log.warning("refused peer frame on %s: %s", key, e)
-            return
+            self.log.warning("refused %s on %s: %s", what, key, e)
+            return None
         origin = msg.meta.edge_id if isinstance(msg, FramePacket) else msg.edge_id
-        if key != self.keys.peer_frames(origin, self.node_id) or origin == self.node_id:
-            self.log.warning("refused peer frame on %s: it says it is from %s", key, origin)
-            return
-        self.peer_inbox.put(msg)  # blocks when full: back-pressure to the origin
+        if key != key_of(origin) or origin == self.node_id:
+            self.log.warning("refused %s on %s: it says it is from %s", what, key, origin)
+            return None
+        return msg, data, origin
+
+    def _on_peer_frames(self, sample: zenoh.Sample) -> None:
+        got = self._origin_message(sample, lambda o: self.keys.peer_frames(o, self.node_id), "peer frame")
+        if got is not None:
+            self.peer_inbox.put(got[0])  # blocks when full: back-pressure to the origin
 
     def _on_peer_forward(self, sample: zenoh.Sample) -> None:
         """A frame (or a session's end) another edge sends to the cloud through us."""
-        key = str(sample.key_expr)
-        try:
-            data = self._unseal(key, sample.payload.to_bytes())
-            msg = decode(data, (FramePacket, OffloadEnd), limits=self.limits)
-        except ProtoError as e:
-            self.log.warning("refused frame to forward on %s: %s", key, e)
+        got = self._origin_message(
+            sample, lambda o: self.keys.peer_forward(o, self.node_id), "frame to forward"
+        )
+        if got is None:
             return
-        origin = msg.meta.edge_id if isinstance(msg, FramePacket) else msg.edge_id
-        if key != self.keys.peer_forward(origin, self.node_id) or origin == self.node_id:
-            self.log.warning("refused frame to forward on %s: it says it is from %s", key, origin)
-            return
+        msg, data, origin = got
         item = _Forward(origin, data, isinstance(msg, FramePacket))
         while not self.stop.is_set():  # blocks while full (back-pressure), but not past a stop
             try:
@@ -686,9 +689,14 @@ class EdgeNode(Node):
             return "local"
         return p
 
+    def _relayed(self) -> bool:
+        """The session's messages go through the relaying peer (``cloud-via:<peer>``, the peer
+        not lost); once it is lost they go to the cloud directly."""
+        return parse_via(self.mode) is not None and not self._relay_lost.is_set()
+
     def _frames_key(self) -> str:
         peer, via = parse_peer(self.mode), parse_via(self.mode)
-        if via is not None and not self._via_direct:
+        if via is not None and self._relayed():
             return self.keys.peer_forward(self.node_id, via)
         return self.keys.frames(self.node_id) if peer is None else self.keys.peer_frames(self.node_id, peer)
 
@@ -719,7 +727,6 @@ class EdgeNode(Node):
             self._session_ref = (self._last_frame, T_ref, start)
             self._target_lost.clear()
             self._relay_lost.clear()
-            self._via_direct = False
             self.mode = target
         if self._target_node(target) in self._targets_down:
             self._target_lost.set()
@@ -761,6 +768,7 @@ class EdgeNode(Node):
         timeout = self.settings.edge.offload_done_timeout_s
         deadline = time.time() + timeout
         next_resend = time.time() + END_RESEND_S
+        relayed = self._relayed()
         # Re-sent every few seconds: an end lost on the way (a router blip) must not leave the
         # stream hanging; a target that already closed the session answers a duplicate with
         # the same reply (or as an unknown session, which is ignored here).
@@ -771,8 +779,8 @@ class EdgeNode(Node):
                 return
             if time.time() >= deadline or self.stop.is_set():
                 break
-            if self._relay_lost.is_set() and not self._via_direct:
-                self._via_direct = True  # the relay died with our end: straight to the cloud
+            if relayed and not self._relayed():
+                relayed = False  # the relay died with our end: re-sent straight to the cloud now
                 next_resend = 0.0
             if time.time() >= next_resend:
                 self._put_frame(payload)
@@ -911,7 +919,8 @@ class EdgeNode(Node):
 
     def _put_frame(self, payload: bytes) -> float:
         key = self._frames_key()
-        return self._put(key, self._seal(key, payload), lan=self.mode != "cloud" and not self._via_direct)
+        lan = parse_peer(self.mode) is not None or self._relayed()
+        return self._put(key, self._seal(key, payload), lan=lan)
 
     def _close_via_direct(self) -> None:
         """The peer relaying our frames to the cloud is gone, the cloud is not: its session
@@ -924,7 +933,6 @@ class EdgeNode(Node):
             parse_via(self.mode),
             self.offload_session,
         )
-        self._via_direct = True
         self._switch("local")
 
     def _offload(self, frame: Any) -> None:
@@ -1126,7 +1134,7 @@ class EdgeNode(Node):
                 self._telemetry()  # a first measurement for the scheduler, before the periodic one
                 if self.frames_done == 2 and self.settings.edge.follow_scheduler:
                     self._first_decision.wait(FIRST_DECISION_WAIT_S)
-            if self.mode != "local" and self._relay_lost.is_set() and not self._via_direct:
+            if parse_via(self.mode) is not None and self._relay_lost.is_set():
                 self._close_via_direct()
             why = self._target_gone() if self.mode != "local" else None
             if why is not None:
