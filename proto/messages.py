@@ -410,6 +410,7 @@ class Telemetry(Message):
     fragment_bytes_per_frame: NonNegFloat | None = None  # measured, while fusing locally
     frames_left: NonNegInt | None = None  # own frames still to come (a peer's own load)
     lan_rate_bps: NonNegFloat | None = None  # measured rate to peer edges (local network)
+    frame_px: Annotated[int, Field(gt=0)] | None = None  # its camera's pixels a frame (width × height)
 
 
 class Decision(Message):

@@ -1058,6 +1058,7 @@ class EdgeNode(Node):
             else None,
             frames_left=None if self.frames_total is None else max(0, self.frames_total - self.frames_seen),
             lan_rate_bps=self.lan_rate_bps,
+            frame_px=self.source.intrinsics.width * self.source.intrinsics.height,
         )
         with self._lock:
             self._told_rates = (self.link_rate_bps, self.lan_rate_bps)

@@ -42,14 +42,23 @@ DEFAULT_FRAME_BYTES = 400_000.0
 FRAGMENT_TO_FRAME_BYTES = 5.0
 # Per-frame track + fuse time on the bench host (320x240, design notes), for unmeasured nodes.
 BENCH_FRAME_S = 0.06
+BENCH_FRAME_PX = 320 * 240
+# How that time scales with a frame's pixels below 320x240, t ∝ px^0.45: the edge pipeline on the
+# placement bench's settings took 27.2 ms a frame at 160x120 and 50.4 ms at 320x240 here (mean of
+# 59 frames of the synthetic room each). Above 320x240 it does not grow: tracking and fusion run
+# at most 320 px wide (``track_width_px``, ``integrate_width_px``; 52.3 ms at 640x480).
+FRAME_PX_EXPONENT = 0.45
 
 
-def _prior_frame_s(prof: DeviceProfile) -> float:
-    """Per-frame time of a node that has measured nothing yet: the bench host's, scaled by the
-    profile's relative speed but never faster than the host the timings came from (a profile's
-    speed is a benchmark ratio; an emulated device runs on this host), so that an unmeasured
-    target is not preferred to a measured one on a promise."""
-    return max(BENCH_FRAME_S, prof.scaled_time_s(BENCH_FRAME_S))
+def _prior_frame_s(prof: DeviceProfile, frame_px: int | None = None) -> float:
+    """Per-frame time of a node that has measured nothing yet, for frames of ``frame_px`` pixels
+    (unknown: 320x240): the bench host's, scaled by the profile's relative speed but never faster
+    than the host the timings came from (a profile's speed is a benchmark ratio; an emulated
+    device runs on this host), so that an unmeasured target is not preferred to a measured one
+    on a promise."""
+    scale = (min(frame_px or BENCH_FRAME_PX, BENCH_FRAME_PX) / BENCH_FRAME_PX) ** FRAME_PX_EXPONENT
+    t = BENCH_FRAME_S * scale
+    return max(t, prof.scaled_time_s(t))
 
 
 class SchedulerNode(Node):
@@ -67,6 +76,11 @@ class SchedulerNode(Node):
         )
         self.limits = settings.limits()
         self._profiles: dict[str, DeviceProfile] = {}
+        # Pixels a frame of each edge with frames left, and the targets priced by the prior
+        # (no frame measured yet) with their last telemetry: see _refresh_priors.
+        self._edge_px: dict[str, int] = {}
+        self._unmeasured: dict[str, tuple[Telemetry, DeviceProfile]] = {}
+        self._prior_px: int | None = None
         self._lock = threading.Lock()
         self._decide_now = threading.Event()  # a node lost or a new edge: decide before the interval
         self._seq = 0
@@ -107,17 +121,49 @@ class SchedulerNode(Node):
                     if tel.frames_left == 0:
                         # Nothing left to place (an idle peer, a finished camera): a target only.
                         self.policy.remove_edge(tel.node_id)
+                        self._edge_px.pop(tel.node_id, None)
                     else:
                         held = self.policy.edges.get(tel.node_id)
                         if held is not None and self._link_stepped(held, tel):
                             self._decide_now.set()  # a link step is acted on now, not next round
                         self.policy.update_edge(self._edge_obs(tel, prof))
+                        if tel.frame_px:
+                            self._edge_px[tel.node_id] = tel.frame_px
                     if self.settings.scheduler.peers:
-                        self.policy.update_target(self._peer_obs(tel, prof))
+                        self._update_target(tel, prof)
                 elif tel.role == "cloud":
-                    self.policy.update_target(self._cloud_obs(tel, prof))
+                    self._update_target(tel, prof)
+                self._refresh_priors()
         except ValueError as e:
             self.log.warning("telemetry from %s not usable: %s", tel.node_id, e)
+
+    def _update_target(self, tel: Telemetry, prof: DeviceProfile) -> None:
+        """``tel``'s node as a target; one that has measured no frame yet is priced with the
+        prior for the frames it would be sent, and remembered so that the price can follow them."""
+        obs = (self._peer_obs if tel.role == "edge" else self._cloud_obs)(tel, prof, self._prior_px)
+        if tel.exec_ms.get("frame"):
+            self._unmeasured.pop(tel.node_id, None)
+        else:
+            self._unmeasured[tel.node_id] = (tel, prof)
+        self.policy.update_target(obs)
+
+    def _refresh_priors(self) -> None:
+        """Targets that have measured nothing are priced for the largest frames an edge with
+        frames left sends (the prior scales with pixels: 160x120 frames take half the time of
+        320x240). When that size changes, their held prices are replaced, not smoothed: an edge is
+        decided for as soon as it first reports, before an idle peer reports again. Priced for
+        320x240 (60 ms, 16.7 fps), an idle peer looked short of two 160x120 cameras' 20 fps that
+        it fuses with time to spare, and one of them was sent elsewhere for the whole run
+        (two-edges-one-idle-peer)."""
+        px = max(self._edge_px.values(), default=None)
+        if px == self._prior_px:
+            return
+        self._prior_px = px
+        for node_id, (tel, prof) in self._unmeasured.items():
+            if node_id in self.policy.targets:
+                self.policy.remove_target(node_id)
+                obs = (self._peer_obs if tel.role == "edge" else self._cloud_obs)(tel, prof, px)
+                self.policy.update_target(obs)
 
     def _link_stepped(self, held: EdgeObservation, tel: Telemetry) -> bool:
         """The edge's measured uplink or local-network rate moved by the policy's step ratio
@@ -133,7 +179,7 @@ class SchedulerNode(Node):
         throttled, so it measures slow); only a device that has measured nothing yet gets the
         bench host's frame time scaled by its profile's relative speed.
         """
-        frame_s = tel.exec_ms.get("frame", 0.0) / 1e3 or _prior_frame_s(prof)
+        frame_s = tel.exec_ms.get("frame", 0.0) / 1e3 or _prior_frame_s(prof, tel.frame_px)
         frame_bytes = tel.offload_frame_bytes or DEFAULT_FRAME_BYTES
         frag_bpf = tel.fragment_bytes_per_frame
         if frag_bpf is None:
@@ -155,14 +201,14 @@ class SchedulerNode(Node):
         )
 
     @staticmethod
-    def _peer_obs(tel: Telemetry, prof: DeviceProfile) -> TargetObservation:
+    def _peer_obs(tel: Telemetry, prof: DeviceProfile, prior_px: int | None = None) -> TargetObservation:
         """An edge as a peer target: its capacity is its measured frame rate less its own camera's
         while it has frames left, whatever its placement now: a peer that takes another edge's
         frames fuses its own frames itself (``policy._no_offload_chains``). Counting the camera
         only while it fused locally offered an edge that offloaded because it could not keep up
         as a peer, and the assignment then made it fuse its own frames and two others' (4 edges
         on this host: one of them served two while its own camera dropped 216 of 240 frames)."""
-        frame_s = tel.exec_ms.get("frame", 0.0) / 1e3 or _prior_frame_s(prof)
+        frame_s = tel.exec_ms.get("frame", 0.0) / 1e3 or _prior_frame_s(prof, prior_px)
         own_busy = tel.frames_left != 0  # None: a live camera, which has no last frame
         return TargetObservation(
             target_id=tel.node_id,
@@ -179,11 +225,11 @@ class SchedulerNode(Node):
         )
 
     @staticmethod
-    def _cloud_obs(tel: Telemetry, prof: DeviceProfile) -> TargetObservation:
+    def _cloud_obs(tel: Telemetry, prof: DeviceProfile, prior_px: int | None = None) -> TargetObservation:
         per_frame_s = tel.exec_ms.get("frame", 0.0) / 1e3
         # No offloaded frame measured yet: the bench host's frame time scaled by the profile.
         if per_frame_s <= 0:
-            per_frame_s = _prior_frame_s(prof)
+            per_frame_s = _prior_frame_s(prof, prior_px)
         return TargetObservation(
             target_id=tel.node_id,
             kind="cloud",
@@ -207,6 +253,9 @@ class SchedulerNode(Node):
             known = node_id in self.policy.targets or node_id in self.policy.edges
             self.policy.remove_target(node_id)
             self.policy.remove_edge(node_id)
+            self._edge_px.pop(node_id, None)
+            self._unmeasured.pop(node_id, None)
+            self._refresh_priors()
         if known:
             self.nodes_lost += 1
             self.log.warning("%s lost its liveliness: forgotten, deciding again", node_id)

@@ -1207,6 +1207,72 @@ def test_a_camera_edge_offers_as_a_peer_only_what_its_own_camera_leaves() -> Non
     assert SchedulerNode._peer_obs(tel("local", 0, 10.0), prof).spare_fps == pytest.approx(100.0)
 
 
+def test_unmeasured_targets_are_priced_for_the_edges_frame_size_as_soon_as_an_edge_reports() -> None:
+    """two-edges-one-idle-peer: an idle peer and the cloud report before the cameras do and have
+    measured nothing. Priced for 320x240 frames (60 ms) the peer has 16.7 fps for two 10 fps
+    cameras; priced for the cameras' 160x120 frames it has 31, and both cameras go to it. The
+    price is replaced when the first camera reports (not smoothed in over seconds), and a
+    measured target's is left alone."""
+    from types import SimpleNamespace
+
+    from proto import Telemetry, encode
+    from scheduler.profiles import load_profile
+    from services.config import Settings
+    from services.scheduler_service import BENCH_FRAME_S, SchedulerNode, _prior_frame_s
+
+    node = SchedulerNode(Settings())
+    t0 = 1000.0
+
+    def report(node_id: str, role: str, profile: str, unix_s: float, **kw: object) -> None:
+        tel = Telemetry(
+            node_id=node_id,
+            role=role,  # type: ignore[arg-type]
+            profile=profile,
+            unix_s=unix_s,
+            cpu_load=0.1,
+            queue_depth=0,
+            frames_behind=0,
+            bytes_sent=0,
+            frames_done=0,
+            fps_target=10.0,
+            **kw,  # type: ignore[arg-type]
+        )
+        payload = encode(tel, limits=node.limits)
+        node._on_telemetry(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload), key_expr="k"))
+
+    report("edge2", "edge", "bench-host", t0, exec_ms={}, frames_left=0, link_rate_bps=100e6, frame_px=19200)
+    report("cloud", "cloud", "cloud-gpu-server", t0, exec_ms={})
+    assert node.policy.targets["edge2"].t_exec_s_per_frame == pytest.approx(BENCH_FRAME_S)
+    cloud_before = node.policy.targets["cloud"].t_exec_s_per_frame
+    for i, eid in enumerate(("edge0", "edge1")):
+        report(
+            eid,
+            "edge",
+            "raspberry-pi-5",
+            t0 + 0.1 * (i + 1),
+            exec_ms={},
+            frames_left=80,
+            link_rate_bps=2e6,
+            lan_rate_bps=100e6,
+            frame_px=160 * 120,
+        )
+    small = _prior_frame_s(load_profile("bench-host"), 160 * 120)
+    assert small == pytest.approx(BENCH_FRAME_S * 0.25**0.45)
+    peer = node.policy.targets["edge2"]
+    assert peer.t_exec_s_per_frame == pytest.approx(small)
+    assert peer.spare_fps > 20.0
+    assert node.policy.targets["cloud"].t_exec_s_per_frame < cloud_before
+    decisions = node.policy.decide(t0 + 0.5)
+    assert {e: d.placement for e, d in decisions.items()} == {"edge0": "peer:edge2", "edge1": "peer:edge2"}
+    # A target that has measured its frames keeps its measurement whatever the edges send.
+    report("edge2", "edge", "bench-host", t0 + 1.0, exec_ms={"frame": 40.0}, frames_left=0, frame_px=19200)
+    report("edge3", "edge", "raspberry-pi-5", t0 + 1.1, exec_ms={}, frames_left=80, frame_px=640 * 480)
+    assert node.policy.targets["edge2"].t_exec_s_per_frame == pytest.approx(0.04, rel=0.3)
+    assert node.policy.targets["cloud"].t_exec_s_per_frame == pytest.approx(
+        cloud_before
+    )  # 640x480: as 320x240
+
+
 def test_is_step_is_a_ratio_either_way_and_never_on_a_missing_value() -> None:
     from scheduler.policy import is_step
 
