@@ -20,6 +20,9 @@ after ``T_world_frag``, rotated against the world lattice, so fusing it is a res
    rounding) as long as no voxel hit ``weight_max``: that is how a fragment is re-fused after
    its pose changes (remove under the old pose, add under the new one).
 
+Steps 1 to 3 run as compiled loops (:mod:`cloud_node.kernels`, numba) where numba is installed
+and works, else as the NumPy code here, which computes the same values.
+
 Storage is an Open3D ``VoxelBlockGrid``: its hash map turns block keys into buffer indices and
 the attribute arrays are written in place through ``.numpy()`` views (they share memory with the
 grid; views are re-taken after every activation, because growth reallocates them). That keeps
@@ -31,6 +34,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from cloud_node import kernels
 from cloud_node.incremental_mesh import IncrementalMesher
 from cloud_node.ply import MeshArrays
 from edge_node.blocks import BlockSet, decode_keys, empty_block_set, encode_keys
@@ -72,6 +76,21 @@ def _empty_resample() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return np.zeros((0, 3), np.int64), empty, empty, np.zeros((0, 3), np.float64)
 
 
+def _block_table(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A dense table over the (n,3) block keys' bounding box: the index of the block at each
+    position, -1 where there is none; with the box's lowest key and its shape. None when the box
+    holds more than ``_TABLE_MAX_BLOCKS`` positions."""
+    k = keys.astype(np.int64)
+    lo = k.min(axis=0)
+    shape = k.max(axis=0) - lo + 1
+    if int(np.prod(shape)) > _TABLE_MAX_BLOCKS:
+        return None
+    table = np.full(int(np.prod(shape)), -1, dtype=np.int64)
+    rel = k - lo
+    table[(rel[:, 0] * shape[1] + rel[:, 1]) * shape[2] + rel[:, 2]] = np.arange(k.shape[0])
+    return table, lo, shape
+
+
 class _FragmentLookup:
     """A fragment's voxels packed for trilinear interpolation at arbitrary points.
 
@@ -96,14 +115,11 @@ class _FragmentLookup:
         self.packed = packed
         self.missing = n * R**3
         keys = blocks.keys.astype(np.int64)
-        self.lo = keys.min(axis=0)
-        self.shape = keys.max(axis=0) - self.lo + 1
-        if int(np.prod(self.shape)) <= _TABLE_MAX_BLOCKS:
-            self.table: np.ndarray | None = np.full(int(np.prod(self.shape)), -1, dtype=np.int64)
-            rel = keys - self.lo
-            self.table[(rel[:, 0] * self.shape[1] + rel[:, 1]) * self.shape[2] + rel[:, 2]] = np.arange(n)
+        table = _block_table(keys)
+        self.table: np.ndarray | None = None
+        if table is not None:
+            self.table, self.lo, self.shape = table
         else:
-            self.table = None
             codes = encode_keys(keys)
             self.order = np.argsort(codes, kind="stable")
             self.sorted_codes = codes[self.order]
@@ -197,6 +213,8 @@ class GlobalTSDF:
         self.max_block_count = int(block_count)
         self.weight_max = float(weight_max)
         self.min_observed_fraction = float(min_observed_fraction)
+        # The compiled resampling (cloud_node.kernels) where it is there; False: NumPy's.
+        self.use_kernels = True
         self._vbg = make_voxel_block_grid(self.voxel_size_m, self.block_resolution, self.max_block_count)
         self._mesher = IncrementalMesher(self.voxel_size_m, self.block_resolution)
 
@@ -282,24 +300,51 @@ class GlobalTSDF:
         """
         vs = self.voxel_size_m
         # 1. Near-surface fragment voxels in world voxel units; the 8 corners of their cells.
-        surf = (blocks.weight > 0) & (np.abs(blocks.tsdf) < 1.0)
-        b, z, y, x = np.nonzero(surf)
-        if b.size == 0:
-            return _empty_resample()
-        R = self.block_resolution
-        v = blocks.keys[b].astype(np.int64) * R + np.stack([x, y, z], axis=1)
-        del b, x, y, z
-        p_world = v.astype(np.float64) @ T_world_frag[:3, :3].T + T_world_frag[:3, 3] / vs
-        cell = np.floor(p_world).astype(np.int64)
-        del p_world, v
+        if self.use_kernels and kernels.usable():
+            rot_w = np.ascontiguousarray(T_world_frag[:3, :3])
+            cell = kernels.surface_cells(
+                blocks.keys, blocks.tsdf, blocks.weight, rot_w, T_world_frag[:3, 3] / vs
+            )
+            if cell.shape[0] == 0:
+                return _empty_resample()
+        else:
+            surf = (blocks.weight > 0) & (np.abs(blocks.tsdf) < 1.0)
+            b, z, y, x = np.nonzero(surf)
+            if b.size == 0:
+                return _empty_resample()
+            R = self.block_resolution
+            v = blocks.keys[b].astype(np.int64) * R + np.stack([x, y, z], axis=1)
+            del b, x, y, z
+            p_world = v.astype(np.float64) @ T_world_frag[:3, :3].T + T_world_frag[:3, 3] / vs
+            cell = np.floor(p_world).astype(np.int64)
+            del p_world, v
         world_vox = self._cell_corners(cell)
         del cell
 
-        # 2. Interpolate the fragment at each world voxel mapped back into it, chunk by chunk.
-        lookup = _FragmentLookup(blocks)
+        # 2. Interpolate the fragment at each world voxel mapped back into it: in one compiled
+        # pass where numba is there and the fragment's block table fits, else chunk by chunk.
         T_frag_world = invert_rigid(T_world_frag)
-        rot = T_frag_world[:3, :3].T
+        rot = np.ascontiguousarray(T_frag_world[:3, :3].T)
         shift = T_frag_world[:3, 3] / vs
+        if self.use_kernels and kernels.usable():
+            table = _block_table(blocks.keys)
+            if table is not None:
+                tbl, lo, shape = table
+                t, w, c, keep = kernels.interpolate_world_voxels(
+                    world_vox,
+                    rot,
+                    shift,
+                    blocks.tsdf,
+                    blocks.weight,
+                    blocks.color,
+                    tbl,
+                    lo,
+                    shape,
+                    self.min_observed_fraction,
+                    _MIN_WEIGHT,
+                )
+                return world_vox[keep], t[keep], w[keep], c[keep]
+        lookup = _FragmentLookup(blocks)
         out_vox, out_t, out_w, out_c = [], [], [], []
         for start in range(0, world_vox.shape[0], _CHUNK_VOXELS):
             g = world_vox[start : start + _CHUNK_VOXELS]
@@ -352,6 +397,8 @@ class GlobalTSDF:
                 bb = cc // R
                 per.append((bb - blo[axis]) * strides_block[axis] + (cc - bb * R) * strides_local[axis])
             parts.append(per)
+        if self.use_kernels and kernels.usable():
+            return kernels.cell_corners(cell, blo, nb, R)
         bitmap = np.zeros(size, dtype=bool)
         for ox, oy, oz in _CORNERS:
             bitmap[parts[0][ox] + parts[1][oy] + parts[2][oz]] = True
@@ -367,6 +414,32 @@ class GlobalTSDF:
         out[:, 1] = (by + blo[1]) * R + ly
         out[:, 2] = (bz + blo[2]) * R + lz
         return out
+
+    def _accumulate_numpy(
+        self,
+        T_view: np.ndarray,
+        W_view: np.ndarray,
+        C_view: np.ndarray,
+        flat: np.ndarray,
+        t: np.ndarray,
+        w: np.ndarray,
+        c: np.ndarray,
+        sign: float,
+    ) -> None:
+        """NumPy's running weighted average (``kernels.accumulate_voxels`` compiled)."""
+        W_old = W_view[flat].astype(np.float64)
+        T_old = T_view[flat].astype(np.float64)
+        C_old = C_view[flat].astype(np.float64)
+        W_new = W_old + sign * w
+        live = W_new >= _MIN_WEIGHT
+        denom = np.where(live, W_new, 1.0)
+        T_new = np.where(live, (T_old * W_old + sign * t * w) / denom, 0.0)
+        C_sum = C_old * W_old[:, None] + sign * c * w[:, None]
+        C_new = np.where(live[:, None], C_sum / denom[:, None], 0.0)
+        W_new = np.where(live, np.minimum(W_new, self.weight_max), 0.0)
+        T_view[flat] = np.clip(T_new, -1.0, 1.0)
+        W_view[flat] = W_new
+        C_view[flat] = np.clip(C_new, 0.0, 255.0)
 
     def _accumulate(self, vox: np.ndarray, t: np.ndarray, w: np.ndarray, c: np.ndarray, sign: float) -> int:
         """Running weighted average of (t, w, c) into world voxels ``vox`` (sign -1: remove)."""
@@ -416,19 +489,12 @@ class GlobalTSDF:
         T_view = self._vbg.attribute("tsdf").numpy().reshape(-1)
         W_view = self._vbg.attribute("weight").numpy().reshape(-1)
         C_view = self._vbg.attribute("color").numpy().reshape(-1, 3)
-        W_old = W_view[flat].astype(np.float64)
-        T_old = T_view[flat].astype(np.float64)
-        C_old = C_view[flat].astype(np.float64)
-        W_new = W_old + sign * w
-        live = W_new >= _MIN_WEIGHT
-        denom = np.where(live, W_new, 1.0)
-        T_new = np.where(live, (T_old * W_old + sign * t * w) / denom, 0.0)
-        C_sum = C_old * W_old[:, None] + sign * c * w[:, None]
-        C_new = np.where(live[:, None], C_sum / denom[:, None], 0.0)
-        W_new = np.where(live, np.minimum(W_new, self.weight_max), 0.0)
-        T_view[flat] = np.clip(T_new, -1.0, 1.0)
-        W_view[flat] = W_new
-        C_view[flat] = np.clip(C_new, 0.0, 255.0)
+        if self.use_kernels and kernels.usable():
+            kernels.accumulate_voxels(
+                T_view, W_view, C_view, flat, t, w, c, sign, _MIN_WEIGHT, self.weight_max
+            )
+        else:
+            self._accumulate_numpy(T_view, W_view, C_view, flat, t, w, c, sign)
 
         touched = int(found.sum())
         self._mesher.mark_dirty(ukeys[found])

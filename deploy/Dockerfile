@@ -20,6 +20,7 @@ ENV PATH=/opt/edgerecon/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     OPENBLAS_NUM_THREADS=1 \
+    NUMBA_CACHE_DIR=/opt/edgerecon/numba-cache \
     LANG=C.UTF-8
 
 # Open3D's CPU wheel links against these system libraries; install whichever the base lacks
@@ -43,13 +44,17 @@ RUN groupadd --system --gid 10001 edgerecon \
  && chown -R edgerecon:edgerecon /data
 
 COPY --from=deps /opt/edgerecon /opt/edgerecon
+# The cloud's compiled fusion kernels (numba) are compiled here, once, into NUMBA_CACHE_DIR
+# (the service's user may write it: numba refuses a cache it cannot write to).
 COPY dist/ /tmp/build/dist/
 COPY healthcheck.py render_scene.py /tmp/build/
 RUN pip install --no-index --no-deps --no-cache-dir --disable-pip-version-check -q /tmp/build/dist/edgerecon-*.whl \
  && install -m 0755 /tmp/build/healthcheck.py /usr/local/bin/edgerecon-healthcheck \
  && install -m 0755 /tmp/build/render_scene.py /usr/local/bin/edgerecon-render-scene \
  && rm -rf /tmp/build \
- && python -c "import open3d, cv2, zenoh, zenoh_cli, services.cli"
+ && python -c "import open3d, cv2, zenoh, zenoh_cli, services.cli" \
+ && python -c "from cloud_node import kernels; assert kernels.AVAILABLE; kernels.warm_up()" \
+ && chown -R edgerecon:edgerecon "$NUMBA_CACHE_DIR"
 
 USER edgerecon
 WORKDIR /data

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from cloud_node import kernels
 from cloud_node.fusion import CloudFusion, RegisterJob, VerifyJob
 from cloud_node.incremental_mesh import from_legacy, to_legacy
 from cloud_node.ply import encode_ply
@@ -670,6 +671,11 @@ class CloudNode(Node):
     def main_loop(self) -> None:
         assert self.session is not None
         s = self.session
+        # Fusion's compiled kernels, loaded (or compiled, on a machine's first run) before the
+        # first fragment can wait for them.
+        warm_s = kernels.warm_up()
+        if warm_s:
+            self.log.info("fusion kernels ready in %.2f s", warm_s)
         self._reload()
         ents = [
             s.declare_subscriber(self.keys.fragments_all(), self._on_fragment),

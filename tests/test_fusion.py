@@ -6,6 +6,8 @@ camera, so every expected surface is known exactly.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -466,3 +468,54 @@ def test_global_rejects_bad_input(sphere_frag: tuple[FragmentVolume, np.ndarray]
     g.fuse(blocks, np.eye(4))
     g.clear()
     assert g.block_count() == 0 and len(g.extract_mesh().vertices) == 0
+
+
+def test_compiled_fusion_kernels_give_numpys_grid(sphere_frag: tuple[FragmentVolume, np.ndarray]) -> None:
+    """cloud_node.kernels (numba) and the NumPy path fuse, overlap and remove the same way: the
+    same blocks, weights and colours, tsdf to float32 rounding; also with the world cells'
+    bounding box too large for the bitmap (the NumPy sort path stays in use there)."""
+    from cloud_node import global_model as gm
+    from cloud_node import kernels
+
+    if not kernels.usable():
+        why = "numba is not installed, is disabled (EDGERECON_NUMBA=0) or cannot compile here"
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{why}: it is a dependency")
+        pytest.skip(f"{why}: only the NumPy path exists")
+    vol, _ = sphere_frag
+    blocks = vol.extract_blocks()
+    T1 = np.eye(4)
+    T1[:3, :3] = rot_axis_angle(np.array([0.3, 1.0, 0.2]), np.deg2rad(33.0))
+    T1[:3, 3] = [0.013, -0.2, 0.07]
+    T2 = np.eye(4)
+    T2[:3, :3] = rot_axis_angle(np.array([1.0, 0.0, 0.5]), np.deg2rad(-12.0))
+    T2[:3, 3] = [0.05, 0.004, -0.03]
+
+    def run(use_kernels: bool) -> tuple[int, object]:
+        g = _global()
+        g.use_kernels = use_kernels
+        g.fuse(blocks, T1)
+        g.fuse(blocks, T2)
+        g.fuse(blocks, T1, sign=-1.0)
+        g.fuse(blocks, T1)
+        return g.block_count(), g.extract_blocks()
+
+    n_np, a = run(False)
+    n_k, b = run(True)
+    assert n_np == n_k > 0
+    oa, ob = np.argsort(encode_keys(a.keys)), np.argsort(encode_keys(b.keys))
+    assert np.array_equal(a.keys[oa], b.keys[ob])
+    assert np.abs(a.weight[oa] - b.weight[ob]).max() < 1e-4
+    assert np.abs(a.tsdf[oa] - b.tsdf[ob]).max() < 1e-5
+    assert np.abs(a.color[oa] - b.color[ob]).max() < 1e-3
+
+    # A tiny bitmap limit: the corners come from the sort path, the rest from the kernels.
+    old = gm._BITMAP_MAX_VOXELS
+    gm._BITMAP_MAX_VOXELS = 1
+    try:
+        n_sorted, c = run(True)
+    finally:
+        gm._BITMAP_MAX_VOXELS = old
+    oc = np.argsort(encode_keys(c.keys))
+    assert n_sorted == n_np
+    assert np.abs(c.weight[oc] - a.weight[oa]).max() < 1e-4

@@ -1,0 +1,330 @@
+"""Compiled inner loops of the cloud's fragment fusion (numba), with the NumPy code as fallback.
+
+Why: resampling a moved fragment into the world grid (:mod:`cloud_node.global_model`) was 80 %
+of the cloud's time per fragment, in NumPy passes over millions of voxels (eight gathers, eight
+weight products, masks and temporaries per world voxel). One compiled loop does the same
+arithmetic per voxel in a single pass and releases the interpreter lock while it runs, so the
+cloud's other threads (the offload worker, the ingest callbacks) are not held up by it.
+
+``AVAILABLE`` is False where numba cannot be imported or ``EDGERECON_NUMBA=0`` is set, and
+:func:`usable` also where numba cannot compile them here; the callers then use their NumPy
+path, which computes the same values (the tests compare the two).
+Compiled code is cached on disk (numba's ``cache=True``: beside this file, or in
+``NUMBA_CACHE_DIR``), so only a first run on a machine pays for compiling.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+try:  # pragma: no cover - depends on the installation
+    if os.environ.get("EDGERECON_NUMBA", "1") == "0":
+        raise ImportError("disabled by EDGERECON_NUMBA=0")
+    import numba
+
+    AVAILABLE = True
+except ImportError:  # pragma: no cover
+    numba = None
+    AVAILABLE = False
+
+__all__ = [
+    "AVAILABLE",
+    "accumulate_voxels",
+    "cell_corners",
+    "interpolate_world_voxels",
+    "surface_cells",
+    "warm_up",
+]
+
+
+def _interpolate_world_voxels(
+    world_vox: np.ndarray,
+    rot: np.ndarray,
+    shift: np.ndarray,
+    tsdf: np.ndarray,
+    weight: np.ndarray,
+    color: np.ndarray,
+    table: np.ndarray,
+    lo: np.ndarray,
+    shape: np.ndarray,
+    min_observed_fraction: float,
+    min_weight: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Trilinear tsdf, weight, colour and keep-mask of the fragment at each world voxel.
+
+    ``world_vox`` (M,3) int64 world voxel indices map into the fragment's voxel units as
+    ``q = world_vox @ rot + shift``. The fragment's blocks are ``tsdf``/``weight`` (n,R,R,R) and
+    ``color`` (n,R,R,R,3), indexed [block, z, y, x]; ``table`` is the dense block table over
+    the blocks' bounding box (``lo``, ``shape``), -1 where there is no block. Same rules as
+    ``global_model._FragmentLookup.interpolate``: a neighbour is observed where its weight is
+    positive; tsdf and colour are renormalised over the observed neighbours, the weight counts
+    unobserved ones as 0, and a voxel is kept when the observed mass is at least
+    ``min_observed_fraction`` and the weight at least ``min_weight``. Accumulates in float32
+    like the NumPy path.
+    """
+    R = tsdf.shape[1]
+    M = world_vox.shape[0]
+    t_out = np.empty(M, np.float64)
+    w_out = np.empty(M, np.float64)
+    c_out = np.empty((M, 3), np.float64)
+    keep = np.zeros(M, np.bool_)
+    s1 = shape[1]
+    s2 = shape[2]
+    one = np.float32(1.0)
+    for i in range(M):
+        gx = np.float64(world_vox[i, 0])
+        gy = np.float64(world_vox[i, 1])
+        gz = np.float64(world_vox[i, 2])
+        qx = gx * rot[0, 0] + gy * rot[1, 0] + gz * rot[2, 0] + shift[0]
+        qy = gx * rot[0, 1] + gy * rot[1, 1] + gz * rot[2, 1] + shift[1]
+        qz = gx * rot[0, 2] + gy * rot[1, 2] + gz * rot[2, 2] + shift[2]
+        fx0 = np.floor(qx)
+        fy0 = np.floor(qy)
+        fz0 = np.floor(qz)
+        fx = np.float32(qx - fx0)
+        fy = np.float32(qy - fy0)
+        fz = np.float32(qz - fz0)
+        bx = np.int64(fx0)
+        by = np.int64(fy0)
+        bz = np.int64(fz0)
+        a0 = np.float32(0.0)
+        a1 = np.float32(0.0)
+        a2 = np.float32(0.0)
+        a3 = np.float32(0.0)
+        a4 = np.float32(0.0)
+        a5 = np.float32(0.0)
+        for corner in range(8):
+            ox = corner & 1
+            oy = (corner >> 1) & 1
+            oz = (corner >> 2) & 1
+            cx = bx + ox
+            cy = by + oy
+            cz = bz + oz
+            kx = cx // R
+            ky = cy // R
+            kz = cz // R
+            rx = kx - lo[0]
+            ry = ky - lo[1]
+            rz = kz - lo[2]
+            if rx < 0 or rx >= shape[0] or ry < 0 or ry >= s1 or rz < 0 or rz >= s2:
+                continue
+            bi = table[(rx * s1 + ry) * s2 + rz]
+            if bi < 0:
+                continue
+            lx = cx - kx * R
+            ly = cy - ky * R
+            lz = cz - kz * R
+            wxa = fx if ox else one - fx
+            wya = fy if oy else one - fy
+            wza = fz if oz else one - fz
+            a = wxa * wya * wza
+            wv = weight[bi, lz, ly, lx]
+            a2 += wv * a
+            if wv > 0:
+                a0 += a
+                a1 += tsdf[bi, lz, ly, lx] * a
+                a3 += color[bi, lz, ly, lx, 0] * a
+                a4 += color[bi, lz, ly, lx, 1] * a
+                a5 += color[bi, lz, ly, lx, 2] * a
+        mass = np.float64(a0)
+        w = np.float64(a2)
+        keep[i] = mass >= min_observed_fraction - 1e-6 and w >= min_weight
+        safe = mass if mass > 0 else 1.0
+        t = np.float64(a1) / safe
+        t_out[i] = min(1.0, max(-1.0, t))
+        w_out[i] = w
+        c_out[i, 0] = np.float64(a3) / safe
+        c_out[i, 1] = np.float64(a4) / safe
+        c_out[i, 2] = np.float64(a5) / safe
+    return t_out, w_out, c_out, keep
+
+
+def _surface_cells(
+    keys: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, rot: np.ndarray, shift: np.ndarray
+) -> np.ndarray:
+    """The world cell (floor of the moved position, in world voxels) of each near-surface
+    fragment voxel (``weight > 0`` and ``|tsdf| < 1``), in block, z, y, x order: fragment voxel
+    ``v`` (int, ``keys[b]·R + (x, y, z)``) lands at ``rot @ v + shift``."""
+    n, R = tsdf.shape[0], tsdf.shape[1]
+    count = 0
+    for b in range(n):
+        for z in range(R):
+            for y in range(R):
+                for x in range(R):
+                    if weight[b, z, y, x] > 0 and abs(tsdf[b, z, y, x]) < 1.0:
+                        count += 1
+    cell = np.empty((count, 3), np.int64)
+    j = 0
+    for b in range(n):
+        kx = np.float64(np.int64(keys[b, 0]) * R)
+        ky = np.float64(np.int64(keys[b, 1]) * R)
+        kz = np.float64(np.int64(keys[b, 2]) * R)
+        for z in range(R):
+            for y in range(R):
+                for x in range(R):
+                    if weight[b, z, y, x] > 0 and abs(tsdf[b, z, y, x]) < 1.0:
+                        vx = kx + x
+                        vy = ky + y
+                        vz = kz + z
+                        for a in range(3):
+                            p = vx * rot[a, 0] + vy * rot[a, 1] + vz * rot[a, 2] + shift[a]
+                            cell[j, a] = np.int64(np.floor(p))
+                        j += 1
+    return cell
+
+
+def _cell_corners(cell: np.ndarray, blo: np.ndarray, nb: np.ndarray, R: int) -> np.ndarray:
+    """Distinct corners of the (N,3) world cells as (M,3) int64 voxels, grouped by block in
+    block-code order (``global_model.GlobalTSDF._cell_corners``' bitmap, in one pass each way):
+    the bitmap spans the blocks ``blo`` .. ``blo + nb - 1``, laid out block by block."""
+    R3 = R * R * R
+    s0 = nb[1] * nb[2] * R3
+    s1 = nb[2] * R3
+    size = nb[0] * s0
+    bitmap = np.zeros(size, np.bool_)
+    n = 0
+    for i in range(cell.shape[0]):
+        for corner in range(8):
+            cx = cell[i, 0] + (corner & 1)
+            cy = cell[i, 1] + ((corner >> 1) & 1)
+            cz = cell[i, 2] + ((corner >> 2) & 1)
+            kx = cx // R
+            ky = cy // R
+            kz = cz // R
+            lin = (
+                (kx - blo[0]) * s0
+                + (ky - blo[1]) * s1
+                + (kz - blo[2]) * R3
+                + (cx - kx * R)
+                + (cy - ky * R) * R
+                + (cz - kz * R) * R * R
+            )
+            if not bitmap[lin]:
+                bitmap[lin] = True
+                n += 1
+    out = np.empty((n, 3), np.int64)
+    j = 0
+    for lin in range(size):
+        if bitmap[lin]:
+            blk = lin // R3
+            rem = lin - blk * R3
+            bx = blk // (nb[1] * nb[2])
+            r2 = blk - bx * (nb[1] * nb[2])
+            by = r2 // nb[2]
+            bz = r2 - by * nb[2]
+            lz = rem // (R * R)
+            r3 = rem - lz * (R * R)
+            ly = r3 // R
+            lx = r3 - ly * R
+            out[j, 0] = (bx + blo[0]) * R + lx
+            out[j, 1] = (by + blo[1]) * R + ly
+            out[j, 2] = (bz + blo[2]) * R + lz
+            j += 1
+    return out
+
+
+def _accumulate_voxels(
+    T_view: np.ndarray,
+    W_view: np.ndarray,
+    C_view: np.ndarray,
+    flat: np.ndarray,
+    t: np.ndarray,
+    w: np.ndarray,
+    c: np.ndarray,
+    sign: float,
+    min_weight: float,
+    weight_max: float,
+) -> None:
+    """The running weighted average of ``global_model.GlobalTSDF._accumulate``, in place: voxel
+    ``flat[i]`` of the grid's tsdf/weight/colour views takes ``sign`` × (t, w, c)[i]; a voxel left
+    under ``min_weight`` is emptied, weights are clamped at ``weight_max`` (``flat`` distinct)."""
+    for i in range(flat.shape[0]):
+        k = flat[i]
+        W_old = np.float64(W_view[k])
+        W_new = W_old + sign * w[i]
+        if W_new >= min_weight:
+            T_new = (np.float64(T_view[k]) * W_old + sign * t[i] * w[i]) / W_new
+            T_view[k] = min(1.0, max(-1.0, T_new))
+            for ch in range(3):
+                C_new = (np.float64(C_view[k, ch]) * W_old + sign * c[i, ch] * w[i]) / W_new
+                C_view[k, ch] = min(255.0, max(0.0, C_new))
+            W_view[k] = min(W_new, weight_max)
+        else:
+            T_view[k] = 0.0
+            W_view[k] = 0.0
+            C_view[k, 0] = 0.0
+            C_view[k, 1] = 0.0
+            C_view[k, 2] = 0.0
+
+
+if AVAILABLE:
+    _jit = numba.njit(cache=True, nogil=True)
+    interpolate_world_voxels = _jit(_interpolate_world_voxels)
+    cell_corners = _jit(_cell_corners)
+    surface_cells = _jit(_surface_cells)
+    accumulate_voxels = _jit(_accumulate_voxels)
+else:  # pragma: no cover
+    interpolate_world_voxels = _interpolate_world_voxels
+    cell_corners = _cell_corners
+    surface_cells = _surface_cells
+    accumulate_voxels = _accumulate_voxels
+
+
+_ready: bool | None = None  # None: not tried yet; False: numba failed here, NumPy it is
+
+
+def usable() -> bool:
+    """Whether the compiled kernels can be used: numba is there and they compiled (tried once,
+    on the first call; numba can fail at that point, e.g. with no writable cache directory)."""
+    global _ready
+    if _ready is None:
+        if not AVAILABLE:
+            _ready = False
+        else:
+            try:
+                _compile_all()
+                _ready = True
+            except Exception as e:  # any failure of numba's: the NumPy path is always there
+                import logging
+
+                logging.getLogger("edgerecon.kernels").warning(
+                    "compiled fusion kernels unusable (%s: %s); fusing with NumPy", type(e).__name__, e
+                )
+                _ready = False
+    return _ready
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's cache) every kernel for the argument types fusion passes,
+    so that the first fragment does not wait for it; returns the seconds it took (0 without
+    usable kernels). Run once at a service's start."""
+    import time
+
+    t0 = time.perf_counter()
+    return time.perf_counter() - t0 if usable() else 0.0
+
+
+def _compile_all() -> None:
+    """Call every kernel once on tiny inputs of the types fusion passes them."""
+    R = 2
+    keys = np.zeros((1, 3), np.int32)
+    tsdf = np.zeros((1, R, R, R), np.float32)
+    weight = np.ones((1, R, R, R), np.float32)
+    color = np.zeros((1, R, R, R, 3), np.float32)
+    rot = np.eye(3)
+    shift = np.zeros(3)
+    cell = surface_cells(keys, tsdf, weight, rot, shift)
+    blo = np.zeros(3, np.int64)
+    nb = np.full(3, 2, np.int64)
+    vox = cell_corners(cell, blo, nb, R)
+    table = np.zeros(1, np.int64)
+    t, w, c, _keep = interpolate_world_voxels(
+        vox, rot, shift, tsdf, weight, color, table, blo, np.ones(3, np.int64), 0.5, 1e-3
+    )
+    flat = np.arange(vox.shape[0], dtype=np.int64)
+    T_view = np.zeros(vox.shape[0], np.float32)
+    accumulate_voxels(
+        T_view, T_view.copy(), np.zeros((vox.shape[0], 3), np.float32), flat, t, w, c, 1.0, 1e-3, 1e4
+    )
