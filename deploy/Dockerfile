@@ -53,7 +53,7 @@ RUN pip install --no-index --no-deps --no-cache-dir --disable-pip-version-check 
  && install -m 0755 /tmp/build/render_scene.py /usr/local/bin/edgerecon-render-scene \
  && rm -rf /tmp/build \
  && python -c "import open3d, cv2, zenoh, zenoh_cli, services.cli" \
- && python -c "from cloud_node import kernels; assert kernels.AVAILABLE; kernels.warm_up()" \
+ && python -c "from cloud_node import kernels; assert kernels.usable(), 'numba kernels unusable'" \
  && chown -R edgerecon:edgerecon "$NUMBA_CACHE_DIR"
 
 USER edgerecon
