@@ -60,9 +60,13 @@ class CloudParams(BaseModel):
     loop_closure: bool = Field(True, description="search, verify and optimise loop closures")
     # 5 rather than 2: on 7-Scenes redkitchen split over two edges, verifying five candidates per
     # fragment found 113 loops instead of 24-30 and raised the F-score at 5 cm from 0.56-0.66 to
-    # 0.83-0.84 (same ATE), at about 0.1-0.2 s more cloud time per fragment.
+    # 0.83-0.84 (same ATE), at about 0.1-0.2 s more cloud time per fragment. 8 rather than 5:
+    # replaying the stores of seven live runs of the same split (bench.cloud_offline eval), the
+    # F-score went from 0.741-0.883 to 0.826-0.894 in every one (mean +0.05; loops accepted 84-158
+    # against 60-116), ATE 3.8-5.0 cm either way (mean +0.03 cm), for 60 % more verification on
+    # the slow path (behind the fragments, and shed first under load).
     loop_candidates: int = Field(
-        5, ge=1, le=20, description="place-recognition candidates verified per fragment"
+        8, ge=1, le=20, description="place-recognition candidates verified per fragment"
     )
     loop_min_score: float = Field(0.05, ge=0, le=1, description="place-recognition similarity floor")
     join_by_loop: bool = Field(
