@@ -68,6 +68,12 @@ class CloudNode(Node):
     def __init__(self, settings: Settings) -> None:
         cs = settings.cloud
         super().__init__(settings, cs.id, cs.profile)
+        # Fusion's compiled kernels, loaded (or compiled, on a machine's first run) before this
+        # node joins Zenoh: not between its liveliness token and its subscriptions, where a
+        # fragment put then would find no subscriber.
+        warm_s = kernels.warm_up()
+        if warm_s:
+            self.log.info("fusion kernels ready in %.2f s", warm_s)
         self.limits = settings.limits()
         sl = settings.sealing
         self.seal_key = load_key(sl.key_file) if sl.enabled and sl.key_file is not None else None
@@ -671,11 +677,6 @@ class CloudNode(Node):
     def main_loop(self) -> None:
         assert self.session is not None
         s = self.session
-        # Fusion's compiled kernels, loaded (or compiled, on a machine's first run) before the
-        # first fragment can wait for them.
-        warm_s = kernels.warm_up()
-        if warm_s:
-            self.log.info("fusion kernels ready in %.2f s", warm_s)
         self._reload()
         ents = [
             s.declare_subscriber(self.keys.fragments_all(), self._on_fragment),
