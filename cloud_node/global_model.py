@@ -278,6 +278,11 @@ class GlobalTSDF:
         self._mesher.invalidate()
 
     # ------------------------------------------------------------------ internals
+    @property
+    def _kernels(self) -> bool:
+        """Fuse with the compiled loops (``use_kernels`` and numba usable here)."""
+        return self.use_kernels and kernels.usable()
+
     def _check_grid(self, blocks: BlockSet) -> None:
         if not isinstance(blocks, BlockSet):
             raise GlobalModelError(f"blocks must be a BlockSet, got {type(blocks).__name__}")
@@ -300,7 +305,7 @@ class GlobalTSDF:
         """
         vs = self.voxel_size_m
         # 1. Near-surface fragment voxels in world voxel units; the 8 corners of their cells.
-        if self.use_kernels and kernels.usable():
+        if self._kernels:
             rot_w = np.ascontiguousarray(T_world_frag[:3, :3])
             cell = kernels.surface_cells(
                 blocks.keys, blocks.tsdf, blocks.weight, rot_w, T_world_frag[:3, 3] / vs
@@ -326,7 +331,7 @@ class GlobalTSDF:
         T_frag_world = invert_rigid(T_world_frag)
         rot = np.ascontiguousarray(T_frag_world[:3, :3].T)
         shift = T_frag_world[:3, 3] / vs
-        if self.use_kernels and kernels.usable():
+        if self._kernels:
             table = _block_table(blocks.keys)
             if table is not None:
                 tbl, lo, shape = table
@@ -385,6 +390,8 @@ class GlobalTSDF:
             vox = decode_keys(codes)
             order = np.argsort(encode_keys(vox // R), kind="stable")
             return vox[order]
+        if self._kernels:
+            return kernels.cell_corners(cell, blo, nb, R)
         # Per axis, the linear offset of coordinate c and of c + 1 (block part and voxel part).
         strides_block = np.array([nb[1] * nb[2] * R3, nb[2] * R3, R3], dtype=np.int64)
         strides_local = np.array([1, R, R * R], dtype=np.int64)  # x + y·R + z·R²
@@ -397,8 +404,6 @@ class GlobalTSDF:
                 bb = cc // R
                 per.append((bb - blo[axis]) * strides_block[axis] + (cc - bb * R) * strides_local[axis])
             parts.append(per)
-        if self.use_kernels and kernels.usable():
-            return kernels.cell_corners(cell, blo, nb, R)
         bitmap = np.zeros(size, dtype=bool)
         for ox, oy, oz in _CORNERS:
             bitmap[parts[0][ox] + parts[1][oy] + parts[2][oz]] = True
@@ -489,7 +494,7 @@ class GlobalTSDF:
         T_view = self._vbg.attribute("tsdf").numpy().reshape(-1)
         W_view = self._vbg.attribute("weight").numpy().reshape(-1)
         C_view = self._vbg.attribute("color").numpy().reshape(-1, 3)
-        if self.use_kernels and kernels.usable():
+        if self._kernels:
             kernels.accumulate_voxels(
                 T_view, W_view, C_view, flat, t, w, c, sign, _MIN_WEIGHT, self.weight_max
             )

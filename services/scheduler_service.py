@@ -140,12 +140,16 @@ class SchedulerNode(Node):
     def _update_target(self, tel: Telemetry, prof: DeviceProfile) -> None:
         """``tel``'s node as a target; one that has measured no frame yet is priced with the
         prior for the frames it would be sent, and remembered so that the price can follow them."""
-        obs = (self._peer_obs if tel.role == "edge" else self._cloud_obs)(tel, prof, self._prior_px)
+        obs = self._target_obs(tel, prof, self._prior_px)
         if tel.exec_ms.get("frame"):
             self._unmeasured.pop(tel.node_id, None)
         else:
             self._unmeasured[tel.node_id] = (tel, prof)
         self.policy.update_target(obs)
+
+    def _target_obs(self, tel: Telemetry, prof: DeviceProfile, prior_px: int | None) -> TargetObservation:
+        """An edge's telemetry as a peer target, the cloud's as the cloud."""
+        return (self._peer_obs if tel.role == "edge" else self._cloud_obs)(tel, prof, prior_px)
 
     def _refresh_priors(self) -> None:
         """Targets that have measured nothing are priced for the largest frames an edge with
@@ -162,8 +166,7 @@ class SchedulerNode(Node):
         for node_id, (tel, prof) in self._unmeasured.items():
             if node_id in self.policy.targets:
                 self.policy.remove_target(node_id)
-                obs = (self._peer_obs if tel.role == "edge" else self._cloud_obs)(tel, prof, px)
-                self.policy.update_target(obs)
+                self.policy.update_target(self._target_obs(tel, prof, px))
 
     def _link_stepped(self, held: EdgeObservation, tel: Telemetry) -> bool:
         """The edge's measured uplink or local-network rate moved by the policy's step ratio
