@@ -57,6 +57,7 @@ from proto.sealing import SealingError, is_sealed, load_key, open_sealed
 from scheduler.profiles import load_profile
 from services.config import Settings
 from services.offload_worker import OffloadWorkers
+from services.priority import SessionBoost
 from services.runtime import BLOCK, Node, cpu_load
 
 TRACE_FRAGMENTS = 5000  # the latest fragments whose latency breakdown is kept (cloud_stats.json)
@@ -74,6 +75,15 @@ class CloudNode(Node):
         warm_s = kernels.warm_up()
         if warm_s:
             self.log.info("fusion kernels ready in %.2f s", warm_s)
+        # The fast path's session weight (see services.priority): raised while a fragment is
+        # stored, fused or meshed, where the kernel lets it.
+        self.boost = SessionBoost(cs.fast_path_nice)
+        self.log.info(
+            "fast path session priority: %s",
+            f"nice {cs.fast_path_nice} while busy"
+            if self.boost.active
+            else f"unchanged ({self.boost.reason})",
+        )
         self.limits = settings.limits()
         sl = settings.sealing
         self.seal_key = load_key(sl.key_file) if sl.enabled and sl.key_file is not None else None
@@ -181,6 +191,12 @@ class CloudNode(Node):
             self.open_s += time.perf_counter() - t0
 
     def _ingest_fragment(self, sample: zenoh.Sample, key: str, edge_id: str, seq: int, t_recv: float) -> None:
+        with self.boost:
+            self._ingest_fragment_inner(sample, key, edge_id, seq, t_recv)
+
+    def _ingest_fragment_inner(
+        self, sample: zenoh.Sample, key: str, edge_id: str, seq: int, t_recv: float
+    ) -> None:
         try:
             data = self._unseal(key, sample.payload.to_bytes())
         except SealingError as e:
@@ -568,7 +584,8 @@ class CloudNode(Node):
         t0 = time.perf_counter()
         tr = self.trace.setdefault((frag.edge_id, frag.seq), [t_recv, t_recv])
         tr.append(time.time())
-        self._fuse_inner(frag, t_recv)
+        with self.boost:
+            self._fuse_inner(frag, t_recv)
         tr.append(time.time())
         self._stage("fuse", t0)
 
@@ -584,6 +601,10 @@ class CloudNode(Node):
         self.busy_s += time.perf_counter() - t0
 
     def _build_mesh(self) -> None:
+        with self.boost:
+            self._build_mesh_inner()
+
+    def _build_mesh_inner(self) -> None:
         t0 = time.perf_counter()
         arrays = self.fusion.mesh_arrays()
         rf = self.settings.cloud.refine
@@ -725,7 +746,8 @@ class CloudNode(Node):
             if not fused and self.fusion.join_backlog and not self._fragment_waits():
                 # A newly joined edge's fragments, one a turn, behind new fragments.
                 t0 = time.perf_counter()
-                fused = self.fusion.fuse_joined_pending(1) > 0
+                with self.boost:
+                    fused = self.fusion.fuse_joined_pending(1) > 0
                 self._dirty |= fused
                 self.busy_s += time.perf_counter() - t0
                 self._stage("fuse_joined", t0)
@@ -802,6 +824,13 @@ class CloudNode(Node):
             "offload_sessions_open": len(self.workers.sessions),
             "offload_busy_s": self.workers.busy_s,  # thread CPU seconds (energy)
             "offload_wall_busy_s": self.workers.wall_busy_s,
+            # Whether the fast path raises its session's weight while busy (services.priority).
+            "session_boost": {
+                "active": self.boost.active,
+                "nice": self.boost.nice,
+                "changes": self.boost.writes,
+                "reason": self.boost.reason,
+            },
             "last_reject_reason": self.last_reject_reason,
             "inbox": self.inbox.qsize(),
             "backlog": self.backlog(),

@@ -162,7 +162,9 @@ class CloudSection(BaseModel):
         description="nice of the cloud's fast path (store, fuse, mesh, publish) and of its worker "
         "for offloaded frames where the process "
         "may raise its priority (root or CAP_SYS_NICE; else ignored): on a host shared with edges "
-        "the cloud's fragments go first, as on its own machine; 0 leaves it at the default",
+        "the cloud's fragments go first, as on its own machine; a cloud leading its own session "
+        "also gives the session this nice while it stores, fuses or meshes a fragment (autogroup "
+        "scheduling weighs sessions before threads); 0 leaves it at the default",
     )
     slow_path_nice: int = Field(
         5,
