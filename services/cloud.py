@@ -75,9 +75,9 @@ class CloudNode(Node):
         warm_s = kernels.warm_up()
         if warm_s:
             self.log.info("fusion kernels ready in %.2f s", warm_s)
-        # The fast path's session weight (see services.priority): raised while a fragment is
-        # stored, fused or meshed, where the kernel lets it.
-        self.boost = SessionBoost(cs.fast_path_nice)
+        # The fast path's session weight (see services.priority): with cloud.session_boost,
+        # raised while a fragment is stored, fused or meshed, where the kernel lets it.
+        self.boost = SessionBoost(cs.fast_path_nice, wanted=cs.session_boost)
         self.log.info(
             "fast path session priority: %s",
             f"nice {cs.fast_path_nice} while busy"

@@ -162,9 +162,15 @@ class CloudSection(BaseModel):
         description="nice of the cloud's fast path (store, fuse, mesh, publish) and of its worker "
         "for offloaded frames where the process "
         "may raise its priority (root or CAP_SYS_NICE; else ignored): on a host shared with edges "
-        "the cloud's fragments go first, as on its own machine; a cloud leading its own session "
-        "also gives the session this nice while it stores, fuses or meshes a fragment (autogroup "
-        "scheduling weighs sessions before threads); 0 leaves it at the default",
+        "the cloud's fragments go first, as on its own machine (within the cloud's session: see "
+        "session_boost); 0 leaves it at the default",
+    )
+    session_boost: bool = Field(
+        False,
+        description="give the cloud's session nice fast_path_nice while it stores, fuses or meshes "
+        "a fragment, where it leads its own session and the kernel schedules by session "
+        "(autogroup): on a host shared with edges its fragments then reach the mesh sooner, and "
+        "the edges get less of the CPU (see docs/ARCHITECTURE.md)",
     )
     slow_path_nice: int = Field(
         5,

@@ -11,9 +11,14 @@ and the edge's first fragment 2.2 s for 0.73 s.
 :class:`SessionBoost` gives the session a lower nice (a larger weight) only while some thread is
 inside it (the fast path storing, fusing or meshing a fragment), and puts the old value back when
 the last one leaves, so that the cloud's background work (loop verification, offloaded frames)
-still competes with the edges at an equal share. Where autogroup is off, the process does not lead
-its own session (raising the weight would raise its whole terminal session), or the kernel refuses
-(no CAP_SYS_NICE, inside most containers, where cgroups share the CPU instead), it does nothing.
+still competes with the edges at an equal share. The cloud uses it only with
+``cloud.session_boost``: measured with those four edges, the fragment-to-mesh p95 fell from
+3.9-4.7 s to 1.8-3.5 s, but the edges that fuse their own frames kept 15-26 of their 240 frames
+instead of 25-40, and the maps suffered (F-score 0.15-0.86 in five runs, 0.55-0.98 without).
+
+Where autogroup is off, the process does not lead its own session (raising the weight would raise
+its whole terminal session), or the kernel refuses (no CAP_SYS_NICE, inside most containers, where
+cgroups share the CPU instead), it does nothing.
 """
 
 from __future__ import annotations
@@ -39,7 +44,8 @@ def _read_nice(path: Path) -> int:
 
 
 class SessionBoost:
-    """A re-entrant, thread-safe context that holds this session's autogroup nice at ``nice``.
+    """A re-entrant, thread-safe context that holds this session's autogroup nice at ``nice``
+    (``wanted`` False: it does nothing).
 
     ``with boost: ...`` from any number of threads at once: the first to enter writes ``nice``,
     the last to leave writes back what was there. ``active`` says whether it can do anything
@@ -53,6 +59,7 @@ class SessionBoost:
         autogroup: Path = AUTOGROUP_SELF,
         enabled_flag: Path = AUTOGROUP_ENABLED,
         own_session: bool | None = None,
+        wanted: bool = True,
     ) -> None:
         if not -20 <= nice <= 19:
             raise ValueError(f"nice must be in -20..19, got {nice}")
@@ -66,7 +73,9 @@ class SessionBoost:
         if own_session is None:
             own_session = os.getsid(0) == os.getpid()
         try:
-            if enabled_flag.read_text().strip() != "1":
+            if not wanted:
+                self.reason = "not asked for"
+            elif enabled_flag.read_text().strip() != "1":
                 self.reason = "autogroup scheduling is off"
             elif not own_session:
                 self.reason = "the process does not lead its own session"

@@ -56,13 +56,17 @@ def test_first_in_raises_and_last_out_restores(tmp_path: Path) -> None:
         ("1", False, "/autogroup-7 nice 0\n", "own session"),
         ("1", True, "/autogroup-7 nice -12\n", "already"),
         ("1", True, "garbage\n", "no autogroup"),
+        ("1", None, "/autogroup-7 nice 0\n", "not asked for"),
     ],
 )
 def test_does_nothing_where_it_should_not(
     tmp_path: Path, enabled: str, own: bool, line: str, why: str
 ) -> None:
     flag, group = _files(tmp_path, enabled, line)
-    boost = SessionBoost(-10, autogroup=group, enabled_flag=flag, own_session=own)
+    if own is None:  # asked not to
+        boost = SessionBoost(-10, autogroup=group, enabled_flag=flag, own_session=True, wanted=False)
+    else:
+        boost = SessionBoost(-10, autogroup=group, enabled_flag=flag, own_session=own)
     assert not boost.active
     assert why in boost.reason
     with boost:
