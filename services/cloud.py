@@ -78,6 +78,7 @@ class CloudNode(Node):
         # The fast path's session weight (see services.priority): with cloud.session_boost,
         # raised while a fragment is stored, fused or meshed, where the kernel lets it.
         self.boost = SessionBoost(cs.fast_path_nice, wanted=cs.session_boost)
+        self._fast_tids: set[int] = set()  # Zenoh callback threads already at fast_path_nice
         self.log.info(
             "fast path session priority: %s",
             f"nice {cs.fast_path_nice} while busy"
@@ -190,7 +191,23 @@ class CloudNode(Node):
         finally:
             self.open_s += time.perf_counter() - t0
 
+    def _fast_thread(self) -> None:
+        """Put the calling Zenoh callback thread at ``cloud.fast_path_nice`` (once per thread).
+
+        Storing and acknowledging a fragment is the fast path's first step, run on Zenoh's
+        callback threads; at the default nice they got a sliver of the process's share beside
+        the main thread and the offload worker at -10 (four realtime edges on two cores: 0.7-1.0 s
+        from receipt to stored at p95, for a 5-30 ms write).
+        """
+        tid = threading.get_native_id()
+        if tid in self._fast_tids:
+            return
+        self._fast_tids.add(tid)
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, tid, self.settings.cloud.fast_path_nice)
+
     def _ingest_fragment(self, sample: zenoh.Sample, key: str, edge_id: str, seq: int, t_recv: float) -> None:
+        self._fast_thread()
         with self.boost:
             self._ingest_fragment_inner(sample, key, edge_id, seq, t_recv)
 
@@ -319,6 +336,7 @@ class CloudNode(Node):
 
     # -- offloaded frames ---------------------------------------------------------------------
     def _on_frames(self, sample: zenoh.Sample) -> None:
+        self._fast_thread()
         key = str(sample.key_expr)
         try:
             data = self._unseal(key, sample.payload.to_bytes())

@@ -109,3 +109,30 @@ def test_a_replayed_end_before_the_stored_stream_ends_keeps_what_is_stored(tmp_p
     assert em.final_seq == 4 and em.complete() and len(em.fragments) == em.final_seq + 1
     assert not cf.mark_end(edge, 3, 40) and em.final_seq == 4  # the first end stands
     assert not cf.mark_end("unknown", 1, 10)
+
+
+def test_zenoh_callback_threads_take_the_fast_paths_priority(tmp_path: Path) -> None:
+    """Storing and acking a fragment runs on Zenoh's callback threads: each one that calls in is
+    put at cloud.fast_path_nice once (where the process may raise its priority)."""
+    import os
+    import threading
+
+    import pytest
+
+    node = _node(tmp_path)
+    node.settings.cloud.fast_path_nice = -3 if os.geteuid() == 0 else 3  # (lowering needs no right)
+    seen: list[int] = []
+
+    def callback_thread() -> None:
+        node._fast_thread()
+        node._fast_thread()  # a second call changes nothing
+        seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+
+    t = threading.Thread(target=callback_thread)
+    t.start()
+    t.join()
+    node.store.close()
+    if not hasattr(os, "getpriority"):
+        pytest.skip("no per-thread priorities on this platform")
+    assert seen == [node.settings.cloud.fast_path_nice]
+    assert threading.get_native_id() not in node._fast_tids  # the caller's thread only
