@@ -92,16 +92,15 @@ class SessionBoost:
     def active(self) -> bool:
         return self._base is not None
 
-    def _write(self, value: int) -> bool:
+    def _write(self, value: int) -> None:
         try:
             self._path.write_text(f"{value}\n")
         except OSError as e:  # not permitted: give up for good, quietly after one line
             log.info("session priority left alone: %s", e)
             self.reason = f"not permitted ({e})"
             self._base = None
-            return False
+            return
         self.writes += 1
-        return True
 
     def __enter__(self) -> SessionBoost:
         with self._lock:
