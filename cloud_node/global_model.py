@@ -37,7 +37,7 @@ import open3d as o3d
 from cloud_node import kernels
 from cloud_node.incremental_mesh import IncrementalMesher
 from cloud_node.ply import MeshArrays
-from edge_node.blocks import BlockSet, decode_keys, empty_block_set, encode_keys
+from edge_node.blocks import KEY_MAX, KEY_MIN, BlockSet, decode_keys, empty_block_set, encode_keys
 from edge_node.fusion import (
     CPU,
     check_rigid,
@@ -335,7 +335,7 @@ class GlobalTSDF:
             table = _block_table(blocks.keys)
             if table is not None:
                 tbl, lo, shape = table
-                t, w, c, keep = kernels.interpolate_world_voxels(
+                return kernels.interpolate_world_voxels(
                     world_vox,
                     rot,
                     shift,
@@ -348,7 +348,6 @@ class GlobalTSDF:
                     self.min_observed_fraction,
                     _MIN_WEIGHT,
                 )
-                return world_vox[keep], t[keep], w[keep], c[keep]
         lookup = _FragmentLookup(blocks)
         out_vox, out_t, out_w, out_c = [], [], [], []
         for start in range(0, world_vox.shape[0], _CHUNK_VOXELS):
@@ -379,8 +378,12 @@ class GlobalTSDF:
         """
         R = self.block_resolution
         R3 = R**3
-        lo = cell.min(axis=0)
-        hi = cell.max(axis=0) + 1
+        if self._kernels:
+            lo, hi = kernels.bounds(cell)
+            hi = hi + 1
+        else:
+            lo = cell.min(axis=0)
+            hi = cell.max(axis=0) + 1
         blo = lo // R
         nb = hi // R - blo + 1
         size = int(np.prod(nb)) * R3
@@ -450,16 +453,26 @@ class GlobalTSDF:
         """Running weighted average of (t, w, c) into world voxels ``vox`` (sign -1: remove)."""
         R = self.block_resolution
         R3 = R**3
-        block = vox // R
-        local = vox - block * R
-        bcodes = encode_keys(block)
-        if bcodes.shape[0] and np.all(bcodes[1:] >= bcodes[:-1]):  # grouped (from _resample)
-            starts = np.flatnonzero(np.r_[True, bcodes[1:] != bcodes[:-1]])
-            ucodes = bcodes[starts]
-            inverse = np.repeat(np.arange(starts.shape[0]), np.diff(np.r_[starts, bcodes.shape[0]]))
+        runs = kernels.block_runs(vox, R) if self._kernels else None
+        if runs is not None and runs[3]:  # grouped by block in code order (from _resample)
+            ukeys64, starts, local_idx, _ = runs
+            if ukeys64.size and (ukeys64.min() < KEY_MIN or ukeys64.max() > KEY_MAX):
+                raise GlobalModelError(f"world blocks outside the encodable range [{KEY_MIN}, {KEY_MAX}]")
+            ukeys = ukeys64.astype(np.int32)
+            inverse = local = None
         else:
-            ucodes, inverse = np.unique(bcodes, return_inverse=True)
-        ukeys = decode_keys(ucodes).astype(np.int32)
+            block = vox // R
+            local = vox - block * R
+            bcodes = encode_keys(block)
+            if bcodes.shape[0] and np.all(bcodes[1:] >= bcodes[:-1]):  # grouped (from _resample)
+                run_starts = np.flatnonzero(np.r_[True, bcodes[1:] != bcodes[:-1]])
+                ucodes = bcodes[run_starts]
+                inverse = np.repeat(
+                    np.arange(run_starts.shape[0]), np.diff(np.r_[run_starts, bcodes.shape[0]])
+                )
+            else:
+                ucodes, inverse = np.unique(bcodes, return_inverse=True)
+            ukeys = decode_keys(ucodes).astype(np.int32)
         hm = self._vbg.hashmap()
         keys_t = o3d.core.Tensor(ukeys, device=CPU)
         if sign > 0:
@@ -479,26 +492,28 @@ class GlobalTSDF:
         buf_t, found_t = hm.find(keys_t)
         buf = buf_t.numpy().astype(np.int64)
         found = found_t.numpy().astype(bool)
-        vox_found = found[inverse]
-        if not vox_found.all():  # removal from blocks the model never had: nothing to take away
-            inverse, local, t, w, c = (
-                inverse[vox_found],
-                local[vox_found],
-                t[vox_found],
-                w[vox_found],
-                c[vox_found],
-            )
-        flat = buf[inverse] * R3 + local[:, 2] * (R * R) + local[:, 1] * R + local[:, 0]
 
         # Views share memory with the grid; taken after activation, which may reallocate.
         T_view = self._vbg.attribute("tsdf").numpy().reshape(-1)
         W_view = self._vbg.attribute("weight").numpy().reshape(-1)
         C_view = self._vbg.attribute("color").numpy().reshape(-1, 3)
-        if self._kernels:
+        if inverse is None:  # the compiled path, run by run (a block the grid lacks is skipped)
+            base = np.where(found, buf * R3, -1)
             kernels.accumulate_voxels(
-                T_view, W_view, C_view, flat, t, w, c, sign, _MIN_WEIGHT, self.weight_max
+                T_view, W_view, C_view, base, starts, local_idx, t, w, c, sign, _MIN_WEIGHT, self.weight_max
             )
         else:
+            assert local is not None
+            vox_found = found[inverse]
+            if not vox_found.all():  # removal from blocks the model never had: nothing to take away
+                inverse, local, t, w, c = (
+                    inverse[vox_found],
+                    local[vox_found],
+                    t[vox_found],
+                    w[vox_found],
+                    c[vox_found],
+                )
+            flat = buf[inverse] * R3 + local[:, 2] * (R * R) + local[:, 1] * R + local[:, 0]
             self._accumulate_numpy(T_view, W_view, C_view, flat, t, w, c, sign)
 
         touched = int(found.sum())

@@ -32,6 +32,8 @@ except ImportError:  # pragma: no cover
 __all__ = [
     "AVAILABLE",
     "accumulate_voxels",
+    "block_runs",
+    "bounds",
     "cell_corners",
     "interpolate_world_voxels",
     "surface_cells",
@@ -52,7 +54,7 @@ def _interpolate_world_voxels(
     min_observed_fraction: float,
     min_weight: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Trilinear tsdf, weight, colour and keep-mask of the fragment at each world voxel.
+    """Trilinear tsdf, weight and colour of the fragment at the world voxels it keeps.
 
     ``world_vox`` (M,3) int64 world voxel indices map into the fragment's voxel units as
     ``q = world_vox @ rot + shift``. The fragment's blocks are ``tsdf``/``weight`` (n,R,R,R) and
@@ -63,16 +65,23 @@ def _interpolate_world_voxels(
     unobserved ones as 0, and a voxel is kept when the observed mass is at least
     ``min_observed_fraction`` and the weight at least ``min_weight``. Accumulates in float32
     like the NumPy path.
+
+    Returns the kept voxels only, in their input order: (K,3) voxels, tsdf, weight, (K,3)
+    colour. Why compacted here: the boolean indexing of four arrays afterwards cost a quarter
+    as much as the interpolation. Each voxel's block and in-block index are found with one
+    division per axis (a corner one voxel further is in the same block or the next).
     """
     R = tsdf.shape[1]
     M = world_vox.shape[0]
+    vox_out = np.empty((M, 3), np.int64)
     t_out = np.empty(M, np.float64)
     w_out = np.empty(M, np.float64)
     c_out = np.empty((M, 3), np.float64)
-    keep = np.zeros(M, np.bool_)
+    s0 = shape[0]
     s1 = shape[1]
     s2 = shape[2]
     one = np.float32(1.0)
+    j = 0
     for i in range(M):
         gx = np.float64(world_vox[i, 0])
         gy = np.float64(world_vox[i, 1])
@@ -89,6 +98,15 @@ def _interpolate_world_voxels(
         bx = np.int64(fx0)
         by = np.int64(fy0)
         bz = np.int64(fz0)
+        kx = bx // R
+        ky = by // R
+        kz = bz // R
+        lx0 = bx - kx * R
+        ly0 = by - ky * R
+        lz0 = bz - kz * R
+        rx0 = kx - lo[0]
+        ry0 = ky - lo[1]
+        rz0 = kz - lo[2]
         a0 = np.float32(0.0)
         a1 = np.float32(0.0)
         a2 = np.float32(0.0)
@@ -99,23 +117,26 @@ def _interpolate_world_voxels(
             ox = corner & 1
             oy = (corner >> 1) & 1
             oz = (corner >> 2) & 1
-            cx = bx + ox
-            cy = by + oy
-            cz = bz + oz
-            kx = cx // R
-            ky = cy // R
-            kz = cz // R
-            rx = kx - lo[0]
-            ry = ky - lo[1]
-            rz = kz - lo[2]
-            if rx < 0 or rx >= shape[0] or ry < 0 or ry >= s1 or rz < 0 or rz >= s2:
+            rx = rx0
+            lx = lx0 + ox
+            if lx == R:
+                rx += 1
+                lx = 0
+            ry = ry0
+            ly = ly0 + oy
+            if ly == R:
+                ry += 1
+                ly = 0
+            rz = rz0
+            lz = lz0 + oz
+            if lz == R:
+                rz += 1
+                lz = 0
+            if rx < 0 or rx >= s0 or ry < 0 or ry >= s1 or rz < 0 or rz >= s2:
                 continue
             bi = table[(rx * s1 + ry) * s2 + rz]
             if bi < 0:
                 continue
-            lx = cx - kx * R
-            ly = cy - ky * R
-            lz = cz - kz * R
             wxa = fx if ox else one - fx
             wya = fy if oy else one - fy
             wza = fz if oz else one - fz
@@ -130,15 +151,20 @@ def _interpolate_world_voxels(
                 a5 += color[bi, lz, ly, lx, 2] * a
         mass = np.float64(a0)
         w = np.float64(a2)
-        keep[i] = mass >= min_observed_fraction - 1e-6 and w >= min_weight
+        if not (mass >= min_observed_fraction - 1e-6 and w >= min_weight):
+            continue
         safe = mass if mass > 0 else 1.0
         t = np.float64(a1) / safe
-        t_out[i] = min(1.0, max(-1.0, t))
-        w_out[i] = w
-        c_out[i, 0] = np.float64(a3) / safe
-        c_out[i, 1] = np.float64(a4) / safe
-        c_out[i, 2] = np.float64(a5) / safe
-    return t_out, w_out, c_out, keep
+        vox_out[j, 0] = world_vox[i, 0]
+        vox_out[j, 1] = world_vox[i, 1]
+        vox_out[j, 2] = world_vox[i, 2]
+        t_out[j] = min(1.0, max(-1.0, t))
+        w_out[j] = w
+        c_out[j, 0] = np.float64(a3) / safe
+        c_out[j, 1] = np.float64(a4) / safe
+        c_out[j, 2] = np.float64(a5) / safe
+        j += 1
+    return vox_out[:j], t_out[:j], w_out[:j], c_out[:j]
 
 
 def _surface_cells(
@@ -177,59 +203,152 @@ def _surface_cells(
 
 def _cell_corners(cell: np.ndarray, blo: np.ndarray, nb: np.ndarray, R: int) -> np.ndarray:
     """Distinct corners of the (N,3) world cells as (M,3) int64 voxels, grouped by block in
-    block-code order (``global_model.GlobalTSDF._cell_corners``' bitmap, in one pass each way):
-    the bitmap spans the blocks ``blo`` .. ``blo + nb - 1``, laid out block by block."""
+    block-code order (the order of ``global_model.GlobalTSDF._cell_corners``' bitmap): the
+    blocks lie within ``blo`` .. ``blo + nb - 1``.
+
+    Why a bitmap per touched block, not one over the whole box: a fragment's cells touch a
+    sixth of the blocks in their bounding box (room-noisy: 420 blocks of a 2,860-block box), and
+    clearing and scanning the box's bitmap (12 M entries) cost more than marking the corners.
+    """
     R3 = R * R * R
-    s0 = nb[1] * nb[2] * R3
-    s1 = nb[2] * R3
-    size = nb[0] * s0
-    bitmap = np.zeros(size, np.bool_)
+    nbx = nb[0]
+    nby = nb[1]
+    nbz = nb[2]
+    slot = np.full(nbx * nby * nbz, -1, np.int64)  # box block -> its bitmap, -1: untouched
+    # Pass 1: the blocks any corner falls in (a corner one voxel on is in this block or the next).
+    for i in range(cell.shape[0]):
+        kx = cell[i, 0] // R
+        ky = cell[i, 1] // R
+        kz = cell[i, 2] // R
+        ex = 1 if cell[i, 0] - kx * R == R - 1 else 0
+        ey = 1 if cell[i, 1] - ky * R == R - 1 else 0
+        ez = 1 if cell[i, 2] - kz * R == R - 1 else 0
+        for dx in range(ex + 1):
+            for dy in range(ey + 1):
+                for dz in range(ez + 1):
+                    slot[((kx + dx - blo[0]) * nby + (ky + dy - blo[1])) * nbz + (kz + dz - blo[2])] = 0
+    n_blocks = 0
+    for b in range(slot.shape[0]):  # box order is block-code order
+        if slot[b] == 0:
+            slot[b] = n_blocks
+            n_blocks += 1
+    bitmap = np.zeros(n_blocks * R3, np.bool_)
     n = 0
     for i in range(cell.shape[0]):
+        kx0 = cell[i, 0] // R
+        ky0 = cell[i, 1] // R
+        kz0 = cell[i, 2] // R
+        lx0 = cell[i, 0] - kx0 * R
+        ly0 = cell[i, 1] - ky0 * R
+        lz0 = cell[i, 2] - kz0 * R
         for corner in range(8):
-            cx = cell[i, 0] + (corner & 1)
-            cy = cell[i, 1] + ((corner >> 1) & 1)
-            cz = cell[i, 2] + ((corner >> 2) & 1)
-            kx = cx // R
-            ky = cy // R
-            kz = cz // R
-            lin = (
-                (kx - blo[0]) * s0
-                + (ky - blo[1]) * s1
-                + (kz - blo[2]) * R3
-                + (cx - kx * R)
-                + (cy - ky * R) * R
-                + (cz - kz * R) * R * R
-            )
+            kx = kx0
+            lx = lx0 + (corner & 1)
+            if lx == R:
+                kx += 1
+                lx = 0
+            ky = ky0
+            ly = ly0 + ((corner >> 1) & 1)
+            if ly == R:
+                ky += 1
+                ly = 0
+            kz = kz0
+            lz = lz0 + ((corner >> 2) & 1)
+            if lz == R:
+                kz += 1
+                lz = 0
+            b = slot[((kx - blo[0]) * nby + (ky - blo[1])) * nbz + (kz - blo[2])]
+            lin = b * R3 + lx + ly * R + lz * R * R
             if not bitmap[lin]:
                 bitmap[lin] = True
                 n += 1
     out = np.empty((n, 3), np.int64)
     j = 0
-    for lin in range(size):
-        if bitmap[lin]:
-            blk = lin // R3
-            rem = lin - blk * R3
-            bx = blk // (nb[1] * nb[2])
-            r2 = blk - bx * (nb[1] * nb[2])
-            by = r2 // nb[2]
-            bz = r2 - by * nb[2]
-            lz = rem // (R * R)
-            r3 = rem - lz * (R * R)
-            ly = r3 // R
-            lx = r3 - ly * R
-            out[j, 0] = (bx + blo[0]) * R + lx
-            out[j, 1] = (by + blo[1]) * R + ly
-            out[j, 2] = (bz + blo[2]) * R + lz
-            j += 1
+    for bb in range(slot.shape[0]):
+        b = slot[bb]
+        if b < 0:
+            continue
+        bx = bb // (nby * nbz)
+        r2 = bb - bx * (nby * nbz)
+        by = r2 // nbz
+        bz = r2 - by * nbz
+        ox = (bx + blo[0]) * R
+        oy = (by + blo[1]) * R
+        oz = (bz + blo[2]) * R
+        base = b * R3
+        for rem in range(R3):
+            if bitmap[base + rem]:
+                lz = rem // (R * R)
+                r3 = rem - lz * (R * R)
+                ly = r3 // R
+                lx = r3 - ly * R
+                out[j, 0] = ox + lx
+                out[j, 1] = oy + ly
+                out[j, 2] = oz + lz
+                j += 1
     return out
+
+
+def _bounds(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-column minimum and maximum of a non-empty (N,3) int64 array (NumPy's
+    ``min(axis=0)`` and ``max(axis=0)`` over a fragment's 330k cells took 18 ms)."""
+    lo = a[0].copy()
+    hi = a[0].copy()
+    for i in range(1, a.shape[0]):
+        for k in range(3):
+            v = a[i, k]
+            if v < lo[k]:
+                lo[k] = v
+            elif v > hi[k]:
+                hi[k] = v
+    return lo, hi
+
+
+def _block_runs(vox: np.ndarray, R: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """The blocks of (M,3) int64 world voxels that come grouped by block in block-code order
+    (as :func:`cell_corners` and :func:`interpolate_world_voxels` leave them).
+
+    Returns the (B,3) int64 block keys in order, the B+1 run starts (voxels ``starts[r]`` ..
+    ``starts[r+1] - 1`` are in block ``r``), each voxel's index within its block
+    (``x + y·R + z·R²``), and whether the voxels were grouped so (False: the caller sorts; the
+    other results are then meaningless).
+    """
+    M = vox.shape[0]
+    keys = np.empty((M, 3), np.int64)
+    starts = np.empty(M + 1, np.int64)
+    local = np.empty(M, np.int64)
+    nr = 0
+    px = np.int64(0)
+    py = np.int64(0)
+    pz = np.int64(0)
+    ok = True
+    for i in range(M):
+        kx = vox[i, 0] // R
+        ky = vox[i, 1] // R
+        kz = vox[i, 2] // R
+        if nr == 0 or kx != px or ky != py or kz != pz:
+            if nr > 0 and not (kx > px or (kx == px and (ky > py or (ky == py and kz > pz)))):
+                ok = False  # a block seen before, or out of order
+            keys[nr, 0] = kx
+            keys[nr, 1] = ky
+            keys[nr, 2] = kz
+            starts[nr] = i
+            nr += 1
+            px = kx
+            py = ky
+            pz = kz
+        local[i] = (vox[i, 0] - kx * R) + (vox[i, 1] - ky * R) * R + (vox[i, 2] - kz * R) * R * R
+    starts[nr] = M
+    return keys[:nr], starts[: nr + 1], local, ok
 
 
 def _accumulate_voxels(
     T_view: np.ndarray,
     W_view: np.ndarray,
     C_view: np.ndarray,
-    flat: np.ndarray,
+    base: np.ndarray,
+    starts: np.ndarray,
+    local: np.ndarray,
     t: np.ndarray,
     w: np.ndarray,
     c: np.ndarray,
@@ -237,26 +356,33 @@ def _accumulate_voxels(
     min_weight: float,
     weight_max: float,
 ) -> None:
-    """The running weighted average of ``global_model.GlobalTSDF._accumulate``, in place: voxel
-    ``flat[i]`` of the grid's tsdf/weight/colour views takes ``sign`` × (t, w, c)[i]; a voxel left
-    under ``min_weight`` is emptied, weights are clamped at ``weight_max`` (``flat`` distinct)."""
-    for i in range(flat.shape[0]):
-        k = flat[i]
-        W_old = np.float64(W_view[k])
-        W_new = W_old + sign * w[i]
-        if W_new >= min_weight:
-            T_new = (np.float64(T_view[k]) * W_old + sign * t[i] * w[i]) / W_new
-            T_view[k] = min(1.0, max(-1.0, T_new))
-            for ch in range(3):
-                C_new = (np.float64(C_view[k, ch]) * W_old + sign * c[i, ch] * w[i]) / W_new
-                C_view[k, ch] = min(255.0, max(0.0, C_new))
-            W_view[k] = min(W_new, weight_max)
-        else:
-            T_view[k] = 0.0
-            W_view[k] = 0.0
-            C_view[k, 0] = 0.0
-            C_view[k, 1] = 0.0
-            C_view[k, 2] = 0.0
+    """The running weighted average of ``global_model.GlobalTSDF._accumulate``, in place, block
+    run by block run (:func:`_block_runs`): voxel ``base[r] + local[i]`` of the grid's flat
+    tsdf/weight/colour views (``base``: the first voxel of run ``r``'s block there) takes
+    ``sign`` × (t, w, c)[i] for the voxels ``i`` of run ``r``; a run whose ``base`` is negative
+    (a block the grid does not have, on removal) is skipped. A
+    voxel left under ``min_weight`` is emptied, weights are clamped at ``weight_max``."""
+    for r in range(base.shape[0]):
+        b = base[r]
+        if b < 0:
+            continue
+        for i in range(starts[r], starts[r + 1]):
+            k = b + local[i]
+            W_old = np.float64(W_view[k])
+            W_new = W_old + sign * w[i]
+            if W_new >= min_weight:
+                T_new = (np.float64(T_view[k]) * W_old + sign * t[i] * w[i]) / W_new
+                T_view[k] = min(1.0, max(-1.0, T_new))
+                for ch in range(3):
+                    C_new = (np.float64(C_view[k, ch]) * W_old + sign * c[i, ch] * w[i]) / W_new
+                    C_view[k, ch] = min(255.0, max(0.0, C_new))
+                W_view[k] = min(W_new, weight_max)
+            else:
+                T_view[k] = 0.0
+                W_view[k] = 0.0
+                C_view[k, 0] = 0.0
+                C_view[k, 1] = 0.0
+                C_view[k, 2] = 0.0
 
 
 if AVAILABLE:
@@ -265,11 +391,15 @@ if AVAILABLE:
     cell_corners = _jit(_cell_corners)
     surface_cells = _jit(_surface_cells)
     accumulate_voxels = _jit(_accumulate_voxels)
+    block_runs = _jit(_block_runs)
+    bounds = _jit(_bounds)
 else:  # pragma: no cover
     interpolate_world_voxels = _interpolate_world_voxels
     cell_corners = _cell_corners
     surface_cells = _surface_cells
     accumulate_voxels = _accumulate_voxels
+    block_runs = _block_runs
+    bounds = _bounds
 
 
 _ready: bool | None = None  # None: not tried yet; False: numba failed here, NumPy it is
@@ -316,15 +446,27 @@ def _compile_all() -> None:
     rot = np.eye(3)
     shift = np.zeros(3)
     cell = surface_cells(keys, tsdf, weight, rot, shift)
+    bounds(cell)
     blo = np.zeros(3, np.int64)
     nb = np.full(3, 2, np.int64)
     vox = cell_corners(cell, blo, nb, R)
     table = np.zeros(1, np.int64)
-    t, w, c, _keep = interpolate_world_voxels(
+    vox, t, w, c = interpolate_world_voxels(
         vox, rot, shift, tsdf, weight, color, table, blo, np.ones(3, np.int64), 0.5, 1e-3
     )
-    flat = np.arange(vox.shape[0], dtype=np.int64)
-    T_view = np.zeros(vox.shape[0], np.float32)
+    keys, starts, local, _ok = block_runs(vox, R)
+    T_view = np.zeros(max(1, vox.shape[0]) * R**3, np.float32)
     accumulate_voxels(
-        T_view, T_view.copy(), np.zeros((vox.shape[0], 3), np.float32), flat, t, w, c, 1.0, 1e-3, 1e4
+        T_view,
+        T_view.copy(),
+        np.zeros((T_view.shape[0], 3), np.float32),
+        np.zeros(keys.shape[0], np.int64),
+        starts,
+        local,
+        t,
+        w,
+        c,
+        1.0,
+        1e-3,
+        1e4,
     )

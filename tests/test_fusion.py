@@ -471,9 +471,10 @@ def test_global_rejects_bad_input(sphere_frag: tuple[FragmentVolume, np.ndarray]
 
 
 def test_compiled_fusion_kernels_give_numpys_grid(sphere_frag: tuple[FragmentVolume, np.ndarray]) -> None:
-    """cloud_node.kernels (numba) and the NumPy path fuse, overlap and remove the same way: the
-    same blocks, weights and colours, tsdf to float32 rounding; also with the world cells'
-    bounding box too large for the bitmap (the NumPy sort path stays in use there)."""
+    """cloud_node.kernels (numba) and the NumPy path fuse, overlap and remove the same way (also
+    a removal partly over blocks the model never had): the same blocks, weights and colours,
+    tsdf to float32 rounding; also with the world cells' bounding box too large for the bitmap
+    (the NumPy sort path stays in use there)."""
     from cloud_node import global_model as gm
     from cloud_node import kernels
 
@@ -498,6 +499,9 @@ def test_compiled_fusion_kernels_give_numpys_grid(sphere_frag: tuple[FragmentVol
         g.fuse(blocks, T2)
         g.fuse(blocks, T1, sign=-1.0)
         g.fuse(blocks, T1)
+        T3 = T1.copy()
+        T3[:3, 3] += [0.15, 0.0, 0.0]  # partly over blocks the model never had: those are skipped
+        g.fuse(blocks, T3, sign=-1.0)
         return g.block_count(), g.extract_blocks()
 
     n_np, a = run(False)
