@@ -33,7 +33,7 @@ from cloud_node.loop_closure import (
     fragment_point_cloud,
     verify_candidate,
 )
-from cloud_node.place_recognition import PlaceIndex, PlaceParams
+from cloud_node.place_recognition import PlaceIndex, PlaceParams, PlaceRecognitionError, Vocabulary
 from cloud_node.ply import MeshArrays
 from cloud_node.posegraph import PoseGraph, PoseGraphParams, so3_exp, so3_log
 from cloud_node.registration import (
@@ -181,6 +181,23 @@ class RegisterJob:
     results: dict[str, tuple[RegistrationResult, float]] = field(default_factory=dict)
 
 
+@dataclass
+class TrainJob:
+    """Learning the place index's vocabulary, off the fusion thread.
+
+    Planned on the fusion thread (:meth:`CloudFusion.plan_train` copies the descriptors seen so
+    far), computed anywhere (:meth:`CloudFusion.compute_train`: k-majority clustering, 0.3-0.5 s
+    quietly), applied on the fusion thread (:meth:`CloudFusion.apply_train` indexes the
+    fragments that waited and looks for their candidates then).
+    """
+
+    descriptors: np.ndarray
+    n_words: int
+    vocabulary: Vocabulary | None = None
+    error: str | None = None
+    seconds: float = 0.0
+
+
 class CloudFusion:
     def __init__(self, params: CloudParams | None = None) -> None:
         self.params = params or CloudParams()
@@ -214,6 +231,10 @@ class CloudFusion:
         # turns it on: add_fragment then only places, fuses and indexes the fragment and queues
         # its candidates here, so a fragment reaches the mesh without waiting for verification,
         # which the service runs behind it (compute_job on a worker, apply_job back here).
+        # The place index's vocabulary is learnt the same way: inline, or (deferred) through
+        # plan_train / compute_train / apply_train, so that the fragment that brings enough
+        # descriptors is not held up by the training.
+        self._train_in_flight = False
         self.defer_verification = False
         self._jobs: deque[VerifyJob] = deque()
         self._tried_pairs: set[frozenset[tuple[str, int]]] = set()  # candidates queued or verified
@@ -232,6 +253,15 @@ class CloudFusion:
         self._resolving = False
         self.fragments_held = 0  # ever held for a referenced fragment
         self.fragments_refs_unresolved = 0  # fused with their own blocks only (see resolve_held)
+
+    @property
+    def defer_verification(self) -> bool:
+        return self._defer_verification
+
+    @defer_verification.setter
+    def defer_verification(self, on: bool) -> None:
+        self._defer_verification = bool(on)
+        self.place.defer_training = bool(on)
 
     # -- ingest ------------------------------------------------------------------------------
     def _with_references(self, frag: Fragment) -> Fragment | None:
@@ -415,23 +445,68 @@ class CloudFusion:
                 )
         if rec.keypoints is None or len(rec.keypoints) == 0:
             return
+        self._query_loops(rec)
+        self._index(rec)
+        if self.params.join_by_loop:
+            self._join_by_loop(rec)
+
+    def _query_loops(self, rec: FragmentRecord) -> None:
+        """Queue the place index's loop candidates for a world fragment (best scores first,
+        as many as ``loop_candidates_now`` allows)."""
+        assert rec.keypoints is not None
+        key = (rec.edge_id, rec.seq)
         candidates = self.place.query(
             rec.keypoints.descriptors,
             k=self.params.loop_candidates,
             exclude=lambda k: (
-                (k[0] == rec.edge_id and abs(k[1] - rec.seq) <= 1)
+                (k[0] == rec.edge_id and abs(k[1] - rec.seq) <= 1)  # itself, its neighbours
                 or self.edges[k[0]].fragments[k[1]].T_world_frag is None  # not in the world (yet)
             ),
             min_score=self.params.loop_min_score,
         )
-        self._index(rec)
         keep = max(0, min(self.loop_candidates_now, self.params.loop_candidates))
         self.loops_shed += max(0, len(candidates) - keep)
         candidates = candidates[:keep]  # best scores first
         for cand_key, score in candidates:
             self._submit(VerifyJob("loop", cand_key, key, float(score)))
-        if self.params.join_by_loop:
-            self._join_by_loop(rec)
+
+    # -- the place index's vocabulary, learnt off the fusion thread (deferred) ---------------
+    def plan_train(self) -> TrainJob | None:
+        """A job learning the vocabulary, when one is due and none is out (fusion thread)."""
+        if self._train_in_flight or not self.place.training_due:
+            return None
+        self._train_in_flight = True
+        return TrainJob(*self.place.training_set())
+
+    def compute_train(self, job: TrainJob) -> TrainJob:
+        """Learn the vocabulary (any thread: reads only the job's copy of the descriptors)."""
+        t0 = time.perf_counter()
+        p = self.params.place
+        try:
+            job.vocabulary = Vocabulary.train(job.descriptors, job.n_words, p.kmajority_iterations, p.seed)
+        except PlaceRecognitionError as e:
+            job.error = str(e)
+        job.seconds = time.perf_counter() - t0
+        return job
+
+    def apply_train(self, job: TrainJob) -> int:
+        """Install the vocabulary and index the fragments that waited for it (fusion thread);
+        each then looks for its loop and join candidates, as it would have on arrival. Returns
+        how many fragments were indexed. A failed training is tried again inline, on the next
+        fragment, as without deferral."""
+        self._train_in_flight = False
+        if job.vocabulary is None:
+            log.warning("place vocabulary not learnt (%s); learning it inline from now on", job.error)
+            self.place.defer_training = False
+            return 0
+        keys = self.place.install(job.vocabulary)
+        for edge_id, seq in keys:
+            rec = self.edges[edge_id].fragments[seq]
+            if rec.T_world_frag is not None and self.params.loop_closure:
+                self._query_loops(rec)
+            if self.params.loop_closure and self.params.join_by_loop:
+                self._join_by_loop(rec)
+        return len(keys)
 
     # -- the slow path: verifying candidates ---------------------------------------------------
     def _submit(self, job: VerifyJob) -> None:
@@ -549,6 +624,8 @@ class CloudFusion:
         """Fuse every joined edge's queued fragment, and verify and apply every queued candidate
         here (finalize, replays; each may queue more of the other); returns how many candidates."""
         n = 0
+        if (job := self.plan_train()) is not None:
+            self.apply_train(self.compute_train(job))
         while self._to_world or self._jobs:
             self.fuse_joined_pending(None)
             while (job := self.pop_job()) is not None:

@@ -145,6 +145,11 @@ class PlaceIndex:
         self._weighted: np.ndarray | None = None  # cached L2-normalised TF-IDF rows
         self._idf: np.ndarray | None = None
         self._last_histogram: tuple[np.ndarray, Vocabulary, np.ndarray] | None = None
+        # The vocabulary is learnt on demand (the default: tests, offline replays) or, with
+        # ``defer_training`` (the cloud service), by the caller: :attr:`training_due` says it can
+        # be, from :meth:`training_set`, and :meth:`install` puts it in. Until then the fragments
+        # wait unindexed and queries find nothing.
+        self.defer_training = False
 
     # -- content ---------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -167,7 +172,7 @@ class PlaceIndex:
         if self.vocabulary is None:
             self._pending[fragment_key] = d
             self._pending_count += len(d)
-            if self._pending_count >= self.params.train_min_descriptors:
+            if self.training_due and not self.defer_training:
                 self.train()
             return True
         self._insert(fragment_key, self._histogram(d))
@@ -187,10 +192,14 @@ class PlaceIndex:
         self._keys[row] = None
         self._weighted = None
 
-    def train(self) -> None:
-        """Learn the vocabulary from the fragments seen so far and index them with it."""
-        if self.vocabulary is not None:
-            return
+    @property
+    def training_due(self) -> bool:
+        """No vocabulary yet, and enough descriptors have arrived to learn one."""
+        return self.vocabulary is None and self._pending_count >= self.params.train_min_descriptors
+
+    def training_set(self) -> tuple[np.ndarray, int]:
+        """The descriptors to learn the vocabulary from (the fragments' so far, subsampled
+        beyond ``train_max_descriptors``; a copy) and the vocabulary size for them."""
         if not self._pending:
             raise PlaceRecognitionError("no descriptors to train a vocabulary from")
         alld = np.concatenate(list(self._pending.values()))
@@ -199,11 +208,25 @@ class PlaceIndex:
             rng = np.random.default_rng(self.params.seed)
             alld = alld[rng.choice(len(alld), cap, replace=False)]
         # A vocabulary much larger than a tenth of the training set would mostly hold singletons.
-        n_words = max(2, min(self.params.n_words, len(alld) // 10))
-        self.vocabulary = Vocabulary.train(alld, n_words, self.params.kmajority_iterations, self.params.seed)
+        return alld, max(2, min(self.params.n_words, len(alld) // 10))
+
+    def install(self, vocabulary: Vocabulary) -> list[Hashable]:
+        """Use ``vocabulary`` (learnt from :meth:`training_set`, perhaps on another thread) and
+        index the fragments that waited for it; returns their keys, in the order they came."""
+        if self.vocabulary is not None:
+            raise PlaceRecognitionError("the index has a vocabulary already")
+        self.vocabulary = vocabulary
         pending, self._pending, self._pending_count = self._pending, {}, 0
         for key, d in pending.items():
             self._insert(key, self._histogram(d))
+        return list(pending)
+
+    def train(self) -> None:
+        """Learn the vocabulary from the fragments seen so far and index them with it."""
+        if self.vocabulary is not None:
+            return
+        d, n_words = self.training_set()
+        self.install(Vocabulary.train(d, n_words, self.params.kmajority_iterations, self.params.seed))
 
     # -- queries ---------------------------------------------------------------------------
     def query(
@@ -223,7 +246,7 @@ class PlaceIndex:
         if k < 1:
             raise PlaceRecognitionError(f"k must be at least 1, got {k}")
         if self.vocabulary is None:
-            if not self._pending:
+            if not self._pending or self.defer_training:
                 return []
             self.train()
         if not self._row or len(d) == 0:

@@ -33,7 +33,7 @@ import numpy as np
 import zenoh
 
 from cloud_node import kernels
-from cloud_node.fusion import CloudFusion, RegisterJob, VerifyJob
+from cloud_node.fusion import CloudFusion, RegisterJob, TrainJob, VerifyJob
 from cloud_node.incremental_mesh import from_legacy, to_legacy
 from cloud_node.ply import encode_ply
 from cloud_node.store import FragmentStore
@@ -135,8 +135,8 @@ class CloudNode(Node):
         # The slow path's worker: one job in flight at a time (the queue in CloudFusion stays
         # sheddable); results come back through _slow_out and are applied by the main thread.
         self.fusion.defer_verification = True
-        self._slow_in: queue.Queue[VerifyJob | RegisterJob] = queue.Queue(maxsize=1)
-        self._slow_out: queue.Queue[VerifyJob | RegisterJob | BaseException] = queue.Queue()
+        self._slow_in: queue.Queue[VerifyJob | RegisterJob | TrainJob] = queue.Queue(maxsize=1)
+        self._slow_out: queue.Queue[VerifyJob | RegisterJob | TrainJob | BaseException] = queue.Queue()
         self._slow_in_flight = 0
         self._last_plan_t = 0.0
         self._last_opt_t = 0.0
@@ -497,7 +497,8 @@ class CloudNode(Node):
 
     # -- slow path ---------------------------------------------------------------------------
     def _slow_loop(self) -> None:
-        """Worker thread: verifies loop candidates and registers maps (no map mutation here).
+        """Worker thread: learns the place vocabulary, verifies loop candidates and registers maps
+        (no map mutation here).
 
         Runs at a lower priority (this thread at nice ``cloud.slow_path_nice``; Open3D's pool
         threads keep theirs), so on a CPU shared with edges the fast path gets the cores first
@@ -513,15 +514,17 @@ class CloudNode(Node):
             except queue.Empty:
                 continue
             t0 = time.perf_counter()
-            # A join candidate is cheap and brings a whole edge into the world: default priority.
-            nice = (
-                0 if isinstance(job, VerifyJob) and job.kind == "join" else self.settings.cloud.slow_path_nice
-            )
+            # A join candidate is cheap and brings a whole edge into the world, and no candidate
+            # is found before the vocabulary is learnt: default priority for both.
+            urgent = isinstance(job, TrainJob) or (isinstance(job, VerifyJob) and job.kind == "join")
+            nice = 0 if urgent else self.settings.cloud.slow_path_nice
             with contextlib.suppress(OSError, AttributeError):
                 os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
             try:
                 if isinstance(job, RegisterJob):
                     self.fusion.compute_register(job)
+                elif isinstance(job, TrainJob):
+                    self.fusion.compute_train(job)
                 else:
                     self.fusion.compute_job(job)
                 self._slow_out.put(job)
@@ -548,24 +551,37 @@ class CloudNode(Node):
             elif isinstance(item, RegisterJob):
                 if any(ev.success for ev in self.fusion.apply_register(item)):
                     self._dirty = True
+            elif isinstance(item, TrainJob):
+                self.fusion.apply_train(item)
             else:
                 joined_before = sum(e.joined for e in self.fusion.edges.values())
                 self.fusion.apply_job(item)
                 if sum(e.joined for e in self.fusion.edges.values()) > joined_before:
                     self._dirty = True
             self.busy_s += time.perf_counter() - t0
-            self._stage("apply_" + ("register" if isinstance(item, RegisterJob) else "verdict"), t0)
+            kind = (
+                "register"
+                if isinstance(item, RegisterJob)
+                else "train"
+                if isinstance(item, TrainJob)
+                else "verdict"
+            )
+            self._stage("apply_" + kind, t0)
 
     def _feed_slow(self) -> None:
-        """Hand the worker its next job if it is idle: a due map registration, else the oldest
-        queued loop candidate (after shedding those beyond what the slow path can catch up)."""
+        """Hand the worker its next job if it is idle: the place vocabulary's training, a join
+        candidate, a due map registration, else the oldest queued loop candidate (after shedding
+        those beyond what the slow path can catch up)."""
         if self._slow_in_flight:
             return
         cs = self.settings.cloud
         self.fusion.shed_jobs(cs.shed_all_depth * max(1, cs.params.loop_candidates))
-        # Join candidates first (cheap, and they bring a whole edge into the world), then a due
-        # map-to-map registration (seconds), then loop candidates.
-        job: VerifyJob | RegisterJob | None = self.fusion.pop_job("join")
+        # The place vocabulary first (no candidate is found without it), then join candidates
+        # (cheap, and they bring a whole edge into the world), then a due map-to-map
+        # registration (seconds), then loop candidates.
+        job: VerifyJob | RegisterJob | TrainJob | None = self.fusion.plan_train()
+        if job is None:
+            job = self.fusion.pop_job("join")
         now = time.time()
         if job is None and now - self._last_plan_t >= cs.mesh_interval_s:
             self._last_plan_t = now

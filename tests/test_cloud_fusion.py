@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import threading
 from itertools import zip_longest
 
 import numpy as np
 import pytest
 
-from cloud_node.fusion import CloudFusion, CloudParams, EdgeMap
+from cloud_node.fusion import CloudFusion, CloudParams, EdgeMap, TrainJob
 from edge_node.pipeline import EdgeParams, EdgePipeline
 from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
 from evaluation import ate
@@ -55,6 +56,14 @@ def _run(frags: list[Fragment], loop_closure: bool) -> CloudFusion:
     return cf
 
 
+def _add_as_the_service_does(cf: CloudFusion, f: Fragment) -> None:
+    """add_fragment with ``defer_verification``, then the place vocabulary's training once it is
+    due (the service learns it on its worker thread, between fragments)."""
+    cf.add_fragment(f)
+    if (job := cf.plan_train()) is not None:
+        cf.apply_train(cf.compute_train(job))
+
+
 def test_loop_closure_repairs_drift(two_laps) -> None:
     frags, ts_gt, G = two_laps
     bad = _drifted(frags, 0.6)
@@ -94,7 +103,7 @@ def test_deferred_verification_keeps_the_fast_path_free_and_catches_up(two_laps)
     cf = CloudFusion(CloudParams(loop_closure=True))
     cf.defer_verification = True
     for f in bad:
-        cf.add_fragment(f)
+        _add_as_the_service_does(cf, f)
     queued = cf.verify_backlog
     assert queued > 0 and cf.verify_seconds == 0.0 and not cf.loops
     assert cf.fragments_fused_world == len(bad)  # in the world model before any verification
@@ -115,7 +124,7 @@ def test_shedding_queued_candidates_drops_the_oldest_and_repeats_are_skipped(two
     cf = CloudFusion()
     cf.defer_verification = True
     for f in frags:
-        cf.add_fragment(f)
+        _add_as_the_service_does(cf, f)
     queued = cf.verify_backlog
     newest = list(cf._jobs)[-3:]
     assert cf.shed_jobs(3) == queued - 3 and cf.verify_backlog == 3
@@ -226,7 +235,7 @@ def test_deferred_join_fuses_the_edge_map_a_fragment_at_a_time(two_laps) -> None
     cf = CloudFusion(params)
     cf.defer_verification = True
     for f in lap1 + lap2:
-        cf.add_fragment(f)
+        _add_as_the_service_does(cf, f)
     assert not cf.edges["b"].joined and cf.fragments_fused_world == len(lap1)
     while not cf.edges["b"].joined and (job := cf.pop_job("join")) is not None:
         cf.apply_job(cf.compute_job(job))
@@ -251,6 +260,45 @@ def test_deferred_join_fuses_the_edge_map_a_fragment_at_a_time(two_laps) -> None
     ts, T, ids = cf.trajectory()
     assert set(ids) == {"a", "b"} and len(ts) == 120
     assert ate(ts, T, ts_gt, G).ate_rmse_m < 0.05
+
+
+def test_deferred_training_leaves_the_fusion_thread_and_candidates_follow_it(two_laps) -> None:
+    """In the service's mode the fragment that brings enough descriptors does not learn the
+    place vocabulary itself: a job does, one at a time, on another thread; once it is installed
+    the fragments that waited are indexed and queue their loop and join candidates, and the
+    second edge still joins through one."""
+    frags, ts_gt, G = two_laps
+    lap1, lap2 = _laps_as_two_edges(frags)
+    params = CloudParams()
+    params.registration.min_fitness = 1.0  # joins by loop closure only
+    cf = CloudFusion(params)
+    cf.defer_verification = True
+    for f in lap1 + lap2:
+        cf.add_fragment(f)
+    assert cf.place.training_due and not cf.place.trained and cf.verify_backlog == 0
+    job = cf.plan_train()
+    assert job is not None and cf.plan_train() is None  # one out at a time
+    worker = threading.Thread(target=cf.compute_train, args=(job,))
+    worker.start()
+    worker.join()
+    assert job.vocabulary is not None and job.seconds > 0
+    n = cf.apply_train(job)
+    assert cf.place.trained and n == len(cf.place) > len(frags) // 2
+    assert {j.kind for j in cf._jobs} == {"loop", "join"}
+    cf.drain_jobs()
+    assert cf.edges["b"].joined and cf.fragments_fused_world == len(frags)
+    cf.optimise()
+    cf.refuse_pending(None)
+    ts, T, ids = cf.trajectory()
+    assert set(ids) == {"a", "b"} and ate(ts, T, ts_gt, G).ate_rmse_m < 0.05
+
+
+def test_a_failed_deferred_training_falls_back_to_learning_inline() -> None:
+    cf = CloudFusion()
+    cf.defer_verification = True
+    job = cf.compute_train(TrainJob(np.zeros((50, 32), np.uint8), 5))  # one distinct descriptor
+    assert job.vocabulary is None and "distinct" in (job.error or "")
+    assert cf.apply_train(job) == 0 and not cf.place.defer_training and cf.plan_train() is None
 
 
 def test_join_retries_back_off_geometrically() -> None:
