@@ -23,6 +23,10 @@ Usage::
         --dataset ../shared/data/7scenes-redkitchen [--params '{"loop_candidates": 5}']
 
 ``--fragments`` also takes a run's ``cloud-store/fragments.sqlite`` (stored order is kept).
+
+``fuse --fragments F [--repeats 5]`` times the fusion step alone (every fragment resampled into a
+fresh world grid under its edge's pose; no registration, loops or meshing) and prints the best
+and median pass, for comparing resampling code on the same fragments.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from cloud_node.fusion import CloudFusion, CloudParams
+from edge_node.blocks import QuantisedBlocks, dequantise
 from edge_node.pipeline import EdgeParams, EdgePipeline
 from edge_node.sources import open_source
 from evaluation import ate, mesh_metrics, read_tum_trajectory
@@ -336,6 +341,49 @@ def _loop_summary(
     }
 
 
+# ---------------------------------------------------------------------------------- fuse
+def time_fusion(frags: list[Fragment], repeats: int = 5, block_count: int | None = None) -> dict:
+    """The cloud's fusion step alone: every fragment resampled into one fresh world grid under
+    its edge's odometry pose (no registration, loops or meshing), ``repeats`` times; the best
+    and the median pass, in ms for all and per fragment. Dequantising is done before timing."""
+    from cloud_node import kernels
+    from cloud_node.global_model import GlobalTSDF
+
+    if not frags:
+        raise OfflineError("no fragments to fuse")
+    if repeats < 1:
+        raise OfflineError(f"repeats must be at least 1, got {repeats}")
+    f0 = frags[0]
+    warm_s = kernels.warm_up()
+    posed = []
+    for f in frags:
+        q = QuantisedBlocks(f.block_keys, f.tsdf_q, f.weight_q, f.color_q)
+        posed.append(
+            (dequantise(q, f.voxel_size_m, f.block_resolution, f.sdf_trunc_m), np.asarray(f.T_edge_frag))
+        )
+    passes = []
+    for i in range(repeats):
+        grid = GlobalTSDF(
+            f0.voxel_size_m, f0.block_resolution, f0.sdf_trunc_m, block_count or CloudParams().block_count
+        )
+        t0 = time.perf_counter()
+        for blocks, T in posed:
+            grid.fuse(blocks, T)
+        passes.append((time.perf_counter() - t0) * 1e3)
+        print(f"pass {i + 1}/{repeats}: {passes[-1]:.0f} ms", flush=True)
+    n = len(frags)
+    return {
+        "fragments": n,
+        "blocks_mean": float(np.mean([len(b) for b, _ in posed])),
+        "compiled": kernels.usable(),
+        "warm_up_s": warm_s,
+        "fuse_ms_best": min(passes),
+        "fuse_ms_median": float(np.median(passes)),
+        "per_fragment_ms_best": min(passes) / n,
+        "per_fragment_ms_median": float(np.median(passes)) / n,
+    }
+
+
 # ---------------------------------------------------------------------------------- CLI
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.cloud_offline", description=__doc__.split("\n")[0])
@@ -356,7 +404,14 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--reference-cache", type=Path, default=None, help=".npy cache of the pseudo GT")
     ev.add_argument("--mesh-out", type=Path, default=None)
     ev.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    fu = sub.add_parser("fuse", help="time the fusion step alone (fragments into a world grid)")
+    fu.add_argument("--fragments", required=True, type=Path, help="make's pickle or a fragments.sqlite")
+    fu.add_argument("--repeats", type=int, default=5)
     a = ap.parse_args(argv)
+    if a.cmd == "fuse":
+        out = time_fusion(load_fragments(a.fragments), a.repeats)
+        print(json.dumps(out, indent=1))
+        return 0
     if a.cmd == "make":
         data = make_fragments(a.dataset, a.edges, EdgeParams(**json.loads(a.edge_params)), a.frames)
         a.out.parent.mkdir(parents=True, exist_ok=True)

@@ -204,6 +204,15 @@ def _laps_as_two_edges(frags: list) -> tuple[list, list]:
     return lap1, lap2
 
 
+def _deferred_joining_by_loop_only() -> CloudFusion:
+    """A cloud in the service's mode whose edges can join through a loop closure only."""
+    params = CloudParams()
+    params.registration.min_fitness = 1.0  # no map registration can pass
+    cf = CloudFusion(params)
+    cf.defer_verification = True
+    return cf
+
+
 def test_edge_joins_through_a_loop_closure_when_map_registration_fails(two_laps) -> None:
     """Map-to-map registration made impossible: a verified fragment pair still joins the edge."""
     frags, ts_gt, G = two_laps
@@ -230,10 +239,7 @@ def test_deferred_join_fuses_the_edge_map_a_fragment_at_a_time(two_laps) -> None
     fragments for the world one at a time (the fast path never fuses a whole map at once)."""
     frags, ts_gt, G = two_laps
     lap1, lap2 = _laps_as_two_edges(frags)
-    params = CloudParams()
-    params.registration.min_fitness = 1.0  # joins by loop closure only
-    cf = CloudFusion(params)
-    cf.defer_verification = True
+    cf = _deferred_joining_by_loop_only()
     for f in lap1 + lap2:
         _add_as_the_service_does(cf, f)
     assert not cf.edges["b"].joined and cf.fragments_fused_world == len(lap1)
@@ -269,10 +275,7 @@ def test_deferred_training_leaves_the_fusion_thread_and_candidates_follow_it(two
     second edge still joins through one."""
     frags, ts_gt, G = two_laps
     lap1, lap2 = _laps_as_two_edges(frags)
-    params = CloudParams()
-    params.registration.min_fitness = 1.0  # joins by loop closure only
-    cf = CloudFusion(params)
-    cf.defer_verification = True
+    cf = _deferred_joining_by_loop_only()
     for f in lap1 + lap2:
         cf.add_fragment(f)
     assert cf.place.training_due and not cf.place.trained and cf.verify_backlog == 0

@@ -6,7 +6,14 @@ import pickle
 
 import pytest
 
-from bench.cloud_offline import OfflineError, evaluate_fragments, load_fragments, make_fragments
+from bench.cloud_offline import (
+    OfflineError,
+    evaluate_fragments,
+    load_fragments,
+    main,
+    make_fragments,
+    time_fusion,
+)
 from edge_node.pipeline import EdgeParams
 from edge_node.sources import write_tum_folder
 from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
@@ -36,6 +43,15 @@ def test_fragments_replay_round_robin_and_are_measured(scene, tmp_path) -> None:
     assert res["joined"] == {"edge0": True, "edge1": True}
     assert res["ate_m"] < 0.05
     assert res["loops"]["verified"] >= res["loops"]["accepted"] >= 1
+
+    # The fusion step alone, timed: two passes over the eight fragments, figures per fragment.
+    t = time_fusion(frags, repeats=2)
+    assert t["fragments"] == 8 and t["blocks_mean"] > 0
+    assert 0 < t["fuse_ms_best"] <= t["fuse_ms_median"]
+    assert t["per_fragment_ms_best"] == pytest.approx(t["fuse_ms_best"] / 8)
+    with pytest.raises(OfflineError, match="repeats"):
+        time_fusion(frags, repeats=0)
+    assert main(["fuse", "--fragments", str(path), "--repeats", "1"]) == 0
 
 
 def test_missing_fragment_file_is_an_error(tmp_path) -> None:
