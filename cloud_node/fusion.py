@@ -204,6 +204,7 @@ class CloudFusion:
         self.edges: dict[str, EdgeMap] = {}
         self.world: GlobalTSDF | None = None
         self._grid: tuple[float, int, float] | None = None
+        self._spare: GlobalTSDF | None = None  # the next new map's grid, made ahead (prepare_grid)
         self.anchor: str | None = None
         self.fragments_received = 0
         self.fragments_fused_world = 0
@@ -332,9 +333,33 @@ class CloudFusion:
         return done
 
     def _new_grid(self) -> GlobalTSDF:
+        """A grid for a new map (the world's, or an unjoined edge's): the one made ahead by
+        :meth:`prepare_grid` where it has the right voxels, else a new one."""
         assert self._grid is not None
+        spare, self._spare = self._spare, None
+        if spare is not None and np.allclose(
+            (spare.voxel_size_m, spare.block_resolution, spare.sdf_trunc_m), self._grid
+        ):
+            return spare
         v, r, t = self._grid
         return GlobalTSDF(v, r, t, block_count=self.params.block_count)
+
+    def prepare_grid(
+        self, grid: tuple[float, int, float] | None = None, initial_blocks: int | None = None
+    ) -> bool:
+        """Make the grid the next new map takes, ahead of the fragment that needs it (the cloud
+        service calls this at its start and while no fragment waits). Why: a grid is made
+        zero-filled (Open3D's 1024 blocks of 16³: 84 MB, 60 ms here; 4096: 0.34 s), and one that
+        outgrows its room re-hashes every block it holds on the fast path (0.6 s from 1024
+        blocks); ``initial_blocks`` gives it room. ``grid`` (voxel size, block resolution,
+        truncation) stands in until the first fragment has set the world's. True if one was
+        made."""
+        g = self._grid or grid
+        if self._spare is not None or g is None:
+            return False
+        v, r, t = g
+        self._spare = GlobalTSDF(v, r, t, block_count=self.params.block_count, initial_blocks=initial_blocks)
+        return True
 
     def add_fragment(self, frag: Fragment) -> bool:
         """Fuse one fragment; False if ``(edge_id, seq)`` was already fused (idempotent)."""

@@ -194,6 +194,7 @@ class GlobalTSDF:
         block_count: int = 200000,
         weight_max: float = 1e4,
         min_observed_fraction: float = 0.5,
+        initial_blocks: int | None = None,
     ) -> None:
         if not (np.isfinite(voxel_size_m) and voxel_size_m > 0):
             raise GlobalModelError(f"voxel_size_m must be positive, got {voxel_size_m}")
@@ -213,9 +214,17 @@ class GlobalTSDF:
         self.max_block_count = int(block_count)
         self.weight_max = float(weight_max)
         self.min_observed_fraction = float(min_observed_fraction)
+        # Blocks the grid has room for before its hash map grows. Growing re-hashes every block
+        # (Open3D 0.20: 0.6 s here from 1024 blocks, 2.4 s from 3000 to 8192), so the cloud
+        # service makes its grids roomy ahead of need; None: Open3D's buffer of 84 MB.
+        self.initial_blocks = None if initial_blocks is None else int(initial_blocks)
+        if self.initial_blocks is not None and self.initial_blocks < 1:
+            raise GlobalModelError(f"initial_blocks must be a positive integer, got {initial_blocks}")
         # The compiled resampling (cloud_node.kernels) where it is there; False: NumPy's.
         self.use_kernels = True
-        self._vbg = make_voxel_block_grid(self.voxel_size_m, self.block_resolution, self.max_block_count)
+        self._vbg = make_voxel_block_grid(
+            self.voxel_size_m, self.block_resolution, self.max_block_count, self.initial_blocks
+        )
         self._mesher = IncrementalMesher(self.voxel_size_m, self.block_resolution)
 
     # ------------------------------------------------------------------ public API
@@ -272,9 +281,15 @@ class GlobalTSDF:
         """Blocks currently allocated in the world grid."""
         return int(self._vbg.hashmap().size())
 
+    def block_capacity(self) -> int:
+        """Blocks the grid holds before its hash map has to grow."""
+        return int(self._vbg.hashmap().capacity())
+
     def clear(self) -> None:
         """Forget everything (a fresh grid: Open3D reuses erased buffers without zeroing them)."""
-        self._vbg = make_voxel_block_grid(self.voxel_size_m, self.block_resolution, self.max_block_count)
+        self._vbg = make_voxel_block_grid(
+            self.voxel_size_m, self.block_resolution, self.max_block_count, self.initial_blocks
+        )
         self._mesher.invalidate()
 
     # ------------------------------------------------------------------ internals

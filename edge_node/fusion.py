@@ -70,10 +70,12 @@ class FusionParams(BaseModel):
 
 
 def make_voxel_block_grid(
-    voxel_size_m: float, block_resolution: int, block_count: int
+    voxel_size_m: float, block_resolution: int, block_count: int, initial_blocks: int | None = None
 ) -> o3d.t.geometry.VoxelBlockGrid:
-    """A CPU grid with float32 tsdf/weight/colour, sized for at most ``_INITIAL_VOXELS`` at first."""
-    initial = int(max(1, min(block_count, _INITIAL_VOXELS // block_resolution**3)))
+    """A CPU grid with float32 tsdf/weight/colour, sized for ``initial_blocks`` at first (default:
+    ``_INITIAL_VOXELS`` worth), at most ``block_count``."""
+    first = _INITIAL_VOXELS // block_resolution**3 if initial_blocks is None else int(initial_blocks)
+    initial = int(max(1, min(block_count, first)))
     return o3d.t.geometry.VoxelBlockGrid(
         _ATTR_NAMES,
         (o3d.core.float32, o3d.core.float32, o3d.core.float32),

@@ -742,6 +742,15 @@ class CloudNode(Node):
             s.declare_queryable(self.keys.control(self.node_id, "finalize"), self._on_finalize),
             s.declare_queryable(self.keys.stream_heads_all(), self._on_stream_query),
         ]
+        # The world's grid, made before the first fragment is fused and roomy
+        # (cloud.grid_initial_blocks), in the voxels this deployment's edges are configured with
+        # (a fragment with other voxels gets a grid made for it); the next new edge's grid is
+        # made while no fragment waits. After subscribing: a fragment that comes meanwhile is
+        # stored and acked as ever.
+        fz = self.settings.edge.params.fusion
+        self.fusion.prepare_grid(
+            (fz.voxel_size_m, fz.block_resolution, fz.sdf_trunc_m), self.settings.cloud.grid_initial_blocks
+        )
         interval = self.settings.cloud.mesh_interval_s
         self.every(self.settings.telemetry_interval_s, self._telemetry)
         worker = threading.Thread(target=self._offload_loop, daemon=True, name="cloud-offload")
@@ -793,6 +802,11 @@ class CloudNode(Node):
             if self._dirty and due and (not waiting or fused):
                 self._build_mesh()
                 waiting = self.backlog() > 0
+            if not waiting:  # the next new map's grid, made while no fragment waits
+                t0 = time.perf_counter()
+                if self.fusion.prepare_grid():
+                    self._stage("prepare_grid", t0)
+                    waiting = self.backlog() > 0
             if not waiting:
                 # Slow path, main-thread part: optimisation (at most once per mesh interval: loops
                 # verified meanwhile are optimised together) and re-fusion, giving way to fragments.

@@ -179,6 +179,13 @@ class CloudSection(BaseModel):
         description="nice of the worker that verifies loop candidates and registers maps "
         "(behind the fast path; join checks go back to the default priority where permitted)",
     )
+    grid_initial_blocks: int = Field(
+        4096,
+        ge=1,
+        description="room (voxel blocks) of the world's grid, made at the cloud's start (336 MB "
+        "at 16³ blocks, zero-filled): a grid that outgrows its room re-hashes every block on the "
+        "fast path (an edge's own grid, made while no fragment waits, has Open3D's 1024)",
+    )
     profile: str = Field("bench-host", description="device profile; cloud-gpu-server for a real cloud")
     params: CloudParams = Field(default_factory=CloudParams)
     refine: RefineSection = Field(default_factory=RefineSection)

@@ -304,6 +304,31 @@ def test_a_failed_deferred_training_falls_back_to_learning_inline() -> None:
     assert cf.apply_train(job) == 0 and not cf.place.defer_training and cf.plan_train() is None
 
 
+def test_grids_made_ahead_are_taken_by_new_maps_and_only_when_their_voxels_match(two_laps) -> None:
+    """prepare_grid makes the next new map's grid ahead, roomy (``initial_blocks``): the world
+    takes it, then a new edge's own map takes the next; one made for other voxels is not used."""
+    frags, _, _ = two_laps
+    lap1, lap2 = _laps_as_two_edges(frags)
+    f0 = lap1[0]
+    grid = (f0.voxel_size_m, f0.block_resolution, f0.sdf_trunc_m)
+    cf = CloudFusion()
+    assert cf.prepare_grid(grid, initial_blocks=2048) and not cf.prepare_grid(grid, 2048)  # one ahead
+    spare = cf._spare
+    cf.add_fragment(lap1[0])
+    assert cf.world is spare and cf.world.block_capacity() >= 2048 and cf._spare is None
+    assert cf.prepare_grid(initial_blocks=3000)  # the world's voxels from now on
+    spare = cf._spare
+    cf.add_fragment(lap2[0])
+    assert not cf.edges["b"].joined and cf.edges["b"].local is spare
+    assert spare.block_capacity() >= 3000 and spare.block_count() > 0
+
+    other = CloudFusion()
+    assert other.prepare_grid((f0.voxel_size_m * 2, f0.block_resolution, f0.sdf_trunc_m * 2), 2048)
+    other.add_fragment(lap1[0])
+    assert other.world is not None and other.world.voxel_size_m == pytest.approx(f0.voxel_size_m)
+    assert other.world.block_capacity() < 2048 and other._spare is None
+
+
 def test_join_retries_back_off_geometrically() -> None:
     cf = CloudFusion(CloudParams(join_retry_growth=0.5))
     em = EdgeMap("b")
