@@ -33,7 +33,7 @@ from cloud_node.loop_closure import (
     fragment_point_cloud,
     verify_candidate,
 )
-from cloud_node.place_recognition import PlaceIndex, PlaceParams, PlaceRecognitionError, Vocabulary
+from cloud_node.place_recognition import PlaceIndex, PlaceParams, Vocabulary
 from cloud_node.ply import MeshArrays
 from cloud_node.posegraph import PoseGraph, PoseGraphParams, so3_exp, so3_log
 from cloud_node.registration import (
@@ -236,6 +236,7 @@ class CloudFusion:
         # plan_train / compute_train / apply_train, so that the fragment that brings enough
         # descriptors is not held up by the training.
         self._train_in_flight = False
+        self._train_retry_at = 0  # descriptors waiting before a failed training is tried again
         self.defer_verification = False
         self._jobs: deque[VerifyJob] = deque()
         self._tried_pairs: set[frozenset[tuple[str, int]]] = set()  # candidates queued or verified
@@ -500,6 +501,8 @@ class CloudFusion:
         """A job learning the vocabulary, when one is due and none is out (fusion thread)."""
         if self._train_in_flight or not self.place.training_due:
             return None
+        if self.place.pending_descriptors < self._train_retry_at:
+            return None
         self._train_in_flight = True
         return TrainJob(*self.place.training_set())
 
@@ -509,20 +512,25 @@ class CloudFusion:
         p = self.params.place
         try:
             job.vocabulary = Vocabulary.train(job.descriptors, job.n_words, p.kmajority_iterations, p.seed)
-        except PlaceRecognitionError as e:
-            job.error = str(e)
+        except Exception as e:  # any failure is the job's: apply_train plans it again later
+            job.error = f"{type(e).__name__}: {e}"
+
         job.seconds = time.perf_counter() - t0
         return job
 
     def apply_train(self, job: TrainJob) -> int:
         """Install the vocabulary and index the fragments that waited for it (fusion thread);
         each then looks for its loop and join candidates, as it would have on arrival. Returns
-        how many fragments were indexed. A failed training is tried again inline, on the next
-        fragment, as without deferral."""
+        how many fragments were indexed. A failed training (e.g. too few distinct descriptors)
+        is tried again once twice as many descriptors wait; fusion goes on meanwhile."""
         self._train_in_flight = False
         if job.vocabulary is None:
-            log.warning("place vocabulary not learnt (%s); learning it inline from now on", job.error)
-            self.place.defer_training = False
+            self._train_retry_at = 2 * max(1, len(job.descriptors))
+            log.warning(
+                "place vocabulary not learnt (%s); trying again at %d descriptors",
+                job.error,
+                self._train_retry_at,
+            )
             return 0
         keys = self.place.install(job.vocabulary)
         for edge_id, seq in keys:

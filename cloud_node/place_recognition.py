@@ -193,6 +193,11 @@ class PlaceIndex:
         self._weighted = None
 
     @property
+    def pending_descriptors(self) -> int:
+        """Descriptors of the fragments waiting for the vocabulary."""
+        return self._pending_count
+
+    @property
     def training_due(self) -> bool:
         """No vocabulary yet, and enough descriptors have arrived to learn one."""
         return self.vocabulary is None and self._pending_count >= self.params.train_min_descriptors

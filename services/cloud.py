@@ -559,14 +559,9 @@ class CloudNode(Node):
                 if sum(e.joined for e in self.fusion.edges.values()) > joined_before:
                     self._dirty = True
             self.busy_s += time.perf_counter() - t0
-            kind = (
-                "register"
-                if isinstance(item, RegisterJob)
-                else "train"
-                if isinstance(item, TrainJob)
-                else "verdict"
+            self._stage(
+                "apply_" + {RegisterJob: "register", TrainJob: "train"}.get(type(item), "verdict"), t0
             )
-            self._stage("apply_" + kind, t0)
 
     def _feed_slow(self) -> None:
         """Hand the worker its next job if it is idle: the place vocabulary's training, a join

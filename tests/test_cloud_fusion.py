@@ -296,12 +296,22 @@ def test_deferred_training_leaves_the_fusion_thread_and_candidates_follow_it(two
     assert set(ids) == {"a", "b"} and ate(ts, T, ts_gt, G).ate_rmse_m < 0.05
 
 
-def test_a_failed_deferred_training_falls_back_to_learning_inline() -> None:
+def test_a_failed_deferred_training_is_tried_again_with_more_descriptors(two_laps) -> None:
+    """A training that fails (too few distinct descriptors) leaves the index untrained and
+    fusion going; it is planned again once twice as many descriptors wait."""
+    frags, _, _ = two_laps
     cf = CloudFusion()
     cf.defer_verification = True
     job = cf.compute_train(TrainJob(np.zeros((50, 32), np.uint8), 5))  # one distinct descriptor
     assert job.vocabulary is None and "distinct" in (job.error or "")
-    assert cf.apply_train(job) == 0 and not cf.place.defer_training and cf.plan_train() is None
+    assert cf.apply_train(job) == 0 and not cf.place.trained and cf.place.defer_training
+    cf._train_retry_at = 10**9  # as if the failed set had been huge: no retry yet
+    for f in frags:
+        cf.add_fragment(f)
+    assert cf.fragments_fused_world == len(frags) and cf.place.training_due and cf.plan_train() is None
+    cf._train_retry_at = cf.place.pending_descriptors
+    assert (again := cf.plan_train()) is not None
+    assert cf.apply_train(cf.compute_train(again)) > 0 and cf.place.trained
 
 
 def test_grids_made_ahead_are_taken_by_new_maps_and_only_when_their_voxels_match(two_laps) -> None:
