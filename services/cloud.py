@@ -63,6 +63,13 @@ from services.runtime import BLOCK, Node, cpu_load
 TRACE_FRAGMENTS = 5000  # the latest fragments whose latency breakdown is kept (cloud_stats.json)
 
 
+def _set_thread_nice(nice: int) -> None:
+    """Give the calling thread ``nice`` where the OS lets it (Linux; raising priority needs root
+    or CAP_SYS_NICE); elsewhere it keeps its priority and works the same."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+
+
 class CloudNode(Node):
     role = "cloud"
 
@@ -203,8 +210,7 @@ class CloudNode(Node):
         if tid in self._fast_tids:
             return
         self._fast_tids.add(tid)
-        with contextlib.suppress(OSError, AttributeError):
-            os.setpriority(os.PRIO_PROCESS, tid, self.settings.cloud.fast_path_nice)
+        _set_thread_nice(self.settings.cloud.fast_path_nice)
 
     def _ingest_fragment(self, sample: zenoh.Sample, key: str, edge_id: str, seq: int, t_recv: float) -> None:
         self._fast_thread()
@@ -387,8 +393,7 @@ class CloudNode(Node):
         It runs at ``cloud.fast_path_nice`` like the fast path, where permitted: an offloading
         edge waits on it (its session's close, its frames' back-pressure).
         """
-        with contextlib.suppress(OSError, AttributeError):
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.settings.cloud.fast_path_nice)
+        _set_thread_nice(self.settings.cloud.fast_path_nice)
         while not self.stop.is_set():
             try:
                 msg = self.frames_inbox.get(timeout=0.2)
@@ -505,9 +510,7 @@ class CloudNode(Node):
         and the slow path takes what is left, falling behind (and shedding) rather than delaying
         the mesh.
         """
-        # Not Linux, or not permitted: same priority, and it still works.
-        with contextlib.suppress(OSError, AttributeError):
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.settings.cloud.slow_path_nice)
+        _set_thread_nice(self.settings.cloud.slow_path_nice)
         while not self.stop.is_set():
             try:
                 job = self._slow_in.get(timeout=0.2)
@@ -518,8 +521,7 @@ class CloudNode(Node):
             # is found before the vocabulary is learnt: default priority for both.
             urgent = isinstance(job, TrainJob) or (isinstance(job, VerifyJob) and job.kind == "join")
             nice = 0 if urgent else self.settings.cloud.slow_path_nice
-            with contextlib.suppress(OSError, AttributeError):
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+            _set_thread_nice(nice)
             try:
                 if isinstance(job, RegisterJob):
                     self.fusion.compute_register(job)
@@ -755,8 +757,7 @@ class CloudNode(Node):
         # The fast path (this thread) before the other work on a shared host, where permitted
         # (root or CAP_SYS_NICE; else the default priority). Set after the threads started, so
         # they do not inherit it.
-        with contextlib.suppress(OSError, AttributeError):
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.settings.cloud.fast_path_nice)
+        _set_thread_nice(self.settings.cloud.fast_path_nice)
         cs = self.settings.cloud
         while not self.stop.is_set():
             self._refill()

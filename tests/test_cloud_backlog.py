@@ -119,6 +119,8 @@ def test_zenoh_callback_threads_take_the_fast_paths_priority(tmp_path: Path) -> 
 
     import pytest
 
+    if not hasattr(os, "getpriority"):
+        pytest.skip("no per-thread priorities on this platform")
     node = _node(tmp_path)
     node.settings.cloud.fast_path_nice = -3 if os.geteuid() == 0 else 3  # (lowering needs no right)
     seen: list[int] = []
@@ -132,7 +134,5 @@ def test_zenoh_callback_threads_take_the_fast_paths_priority(tmp_path: Path) -> 
     t.start()
     t.join()
     node.store.close()
-    if not hasattr(os, "getpriority"):
-        pytest.skip("no per-thread priorities on this platform")
     assert seen == [node.settings.cloud.fast_path_nice]
     assert threading.get_native_id() not in node._fast_tids  # the caller's thread only
