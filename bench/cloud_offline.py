@@ -47,8 +47,11 @@ from typing import Any
 
 import numpy as np
 
+from cloud_node import kernels
 from cloud_node.fusion import CloudFusion, CloudParams
-from edge_node.blocks import QuantisedBlocks, dequantise
+from cloud_node.global_model import GlobalTSDF
+from edge_node.blocks import dequantise
+from edge_node.cache import fragment_blocks
 from edge_node.pipeline import EdgeParams, EdgePipeline
 from edge_node.sources import open_source
 from evaluation import ate, mesh_metrics, read_tum_trajectory
@@ -346,9 +349,6 @@ def time_fusion(frags: list[Fragment], repeats: int = 5, block_count: int | None
     """The cloud's fusion step alone: every fragment resampled into one fresh world grid under
     its edge's odometry pose (no registration, loops or meshing), ``repeats`` times; the best
     and the median pass, in ms for all and per fragment. Dequantising is done before timing."""
-    from cloud_node import kernels
-    from cloud_node.global_model import GlobalTSDF
-
     if not frags:
         raise OfflineError("no fragments to fuse")
     if repeats < 1:
@@ -357,10 +357,8 @@ def time_fusion(frags: list[Fragment], repeats: int = 5, block_count: int | None
     warm_s = kernels.warm_up()
     posed = []
     for f in frags:
-        q = QuantisedBlocks(f.block_keys, f.tsdf_q, f.weight_q, f.color_q)
-        posed.append(
-            (dequantise(q, f.voxel_size_m, f.block_resolution, f.sdf_trunc_m), np.asarray(f.T_edge_frag))
-        )
+        blocks = dequantise(fragment_blocks(f), f.voxel_size_m, f.block_resolution, f.sdf_trunc_m)
+        posed.append((blocks, np.asarray(f.T_edge_frag)))
     passes = []
     for i in range(repeats):
         grid = GlobalTSDF(

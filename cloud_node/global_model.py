@@ -37,7 +37,7 @@ import open3d as o3d
 from cloud_node import kernels
 from cloud_node.incremental_mesh import IncrementalMesher
 from cloud_node.ply import MeshArrays
-from edge_node.blocks import KEY_MAX, KEY_MIN, BlockSet, decode_keys, empty_block_set, encode_keys
+from edge_node.blocks import BlockSet, check_key_range, decode_keys, empty_block_set, encode_keys
 from edge_node.fusion import (
     CPU,
     check_rigid,
@@ -468,13 +468,14 @@ class GlobalTSDF:
         """Running weighted average of (t, w, c) into world voxels ``vox`` (sign -1: remove)."""
         R = self.block_resolution
         R3 = R**3
+        # Compiled, block run by block run, where the voxels come grouped by block in code order
+        # (as _resample leaves them); else NumPy, through a per-voxel index into the blocks.
         runs = kernels.block_runs(vox, R) if self._kernels else None
-        if runs is not None and runs[3]:  # grouped by block in code order (from _resample)
+        compiled = runs is not None and runs[3]
+        if compiled:
             ukeys64, starts, local_idx, _ = runs
-            if ukeys64.size and (ukeys64.min() < KEY_MIN or ukeys64.max() > KEY_MAX):
-                raise GlobalModelError(f"world blocks outside the encodable range [{KEY_MIN}, {KEY_MAX}]")
+            check_key_range(ukeys64)
             ukeys = ukeys64.astype(np.int32)
-            inverse = local = None
         else:
             block = vox // R
             local = vox - block * R
@@ -512,13 +513,12 @@ class GlobalTSDF:
         T_view = self._vbg.attribute("tsdf").numpy().reshape(-1)
         W_view = self._vbg.attribute("weight").numpy().reshape(-1)
         C_view = self._vbg.attribute("color").numpy().reshape(-1, 3)
-        if inverse is None:  # the compiled path, run by run (a block the grid lacks is skipped)
+        if compiled:  # a block the grid lacks (on removal) is skipped
             base = np.where(found, buf * R3, -1)
             kernels.accumulate_voxels(
                 T_view, W_view, C_view, base, starts, local_idx, t, w, c, sign, _MIN_WEIGHT, self.weight_max
             )
         else:
-            assert local is not None
             vox_found = found[inverse]
             if not vox_found.all():  # removal from blocks the model never had: nothing to take away
                 inverse, local, t, w, c = (

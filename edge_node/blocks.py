@@ -37,6 +37,13 @@ class BlockSetError(ValueError):
     """A block set (or its quantised form) has inconsistent shapes, dtypes or parameters."""
 
 
+def check_key_range(keys: np.ndarray) -> None:
+    """Raise :class:`BlockSetError` if any coordinate of ``keys`` cannot be encoded."""
+    k = np.asarray(keys)
+    if k.size and (k.min() < KEY_MIN or k.max() > KEY_MAX):
+        raise BlockSetError(f"coordinates outside the encodable range [{KEY_MIN}, {KEY_MAX}]")
+
+
 def encode_keys(keys: np.ndarray) -> np.ndarray:
     """Pack (N,3) integer coordinates into sortable int64 codes (21 bits per axis).
 
@@ -47,8 +54,7 @@ def encode_keys(keys: np.ndarray) -> np.ndarray:
     if k.ndim != 2 or k.shape[1] != 3:
         raise BlockSetError(f"keys must have shape (N, 3), got {k.shape}")
     k = k.astype(np.int64, copy=False)
-    if k.size and (k.min() < KEY_MIN or k.max() > KEY_MAX):
-        raise BlockSetError(f"coordinates outside the encodable range [{KEY_MIN}, {KEY_MAX}]")
+    check_key_range(k)
     k = k + _KEY_OFFSET
     return (k[:, 0] << (2 * _KEY_BITS)) | (k[:, 1] << _KEY_BITS) | k[:, 2]
 
