@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from cloud_node import kernels
 from cloud_node.ply import MeshArrays
 from edge_node.blocks import decode_keys, encode_keys
 from edge_node.fusion import CPU, make_voxel_block_grid, open3d_weight_threshold
@@ -70,6 +71,8 @@ class IncrementalMesher:
         self._dirty: list[np.ndarray] = []  # block codes changed since the last mesh
         self._all_dirty = True
         self._threshold: float | None = None
+        # The compiled split (cloud_node.kernels) where it is there; False: NumPy's (the same regions).
+        self.use_kernels = True
         self.last_stats: dict[str, float | int | bool] = {}
 
     def mark_dirty(self, block_keys: np.ndarray) -> None:
@@ -187,6 +190,16 @@ class IncrementalMesher:
         C = tm.vertex.colors.numpy().astype(np.float64) if "colors" in tm.vertex else np.zeros_like(V)
         N = tm.vertex.normals.numpy().astype(np.float64) if "normals" in tm.vertex else np.zeros_like(V)
         region_size_m = self.voxel_size_m * self.block_resolution * self.region_blocks
+        if self.use_kernels and kernels.usable():
+            ok, order, starts, xyz = kernels.region_groups(V, F, region_size_m)
+            if ok:  # (else a mesh spread too wide for dense counting: NumPy's sort below)
+                codes = encode_keys(xyz)
+                keep = np.ones(codes.shape[0], bool) if keep_regions is None else np.isin(codes, keep_regions)
+                tri, t_at, verts, v_at = kernels.compact_regions(F, order, starts, keep, V.shape[0])
+                for j, code in enumerate(codes[keep].tolist()):
+                    used = verts[v_at[j] : v_at[j + 1]]
+                    out[code] = _RegionMesh(V[used], tri[t_at[j] : t_at[j + 1]], C[used], N[used])
+                return out
         centroid = V[F].mean(axis=1)
         rcodes = encode_keys(np.floor(centroid / region_size_m).astype(np.int64))
         if keep_regions is not None:

@@ -1,10 +1,13 @@
-"""Compiled inner loops of the cloud's fragment fusion (numba), with the NumPy code as fallback.
+"""Compiled inner loops of the cloud's fragment fusion and mesh split (numba), with the NumPy
+code as fallback.
 
 Why: resampling a moved fragment into the world grid (:mod:`cloud_node.global_model`) was 80 %
 of the cloud's time per fragment, in NumPy passes over millions of voxels (eight gathers, eight
 weight products, masks and temporaries per world voxel). One compiled loop does the same
 arithmetic per voxel in a single pass and releases the interpreter lock while it runs, so the
 cloud's other threads (the offload worker, the ingest callbacks) are not held up by it.
+Cutting an extracted mesh into the incremental mesher's regions (:mod:`cloud_node.incremental_mesh`)
+is the other such pass: a region per triangle, then each region's own compacted vertices.
 
 ``AVAILABLE`` is False where numba cannot be imported or ``EDGERECON_NUMBA=0`` is set, and
 :func:`usable` also where numba cannot compile them here; the callers then use their NumPy
@@ -35,7 +38,9 @@ __all__ = [
     "block_runs",
     "bounds",
     "cell_corners",
+    "compact_regions",
     "interpolate_world_voxels",
+    "region_groups",
     "surface_cells",
     "warm_up",
 ]
@@ -385,6 +390,127 @@ def _accumulate_voxels(
                 C_view[k, 2] = 0.0
 
 
+# The most region cells (the regions' bounding box) counted densely by :func:`region_groups`;
+# a mesh spread wider than that is grouped by sorting instead (the caller's NumPy path).
+MAX_REGION_CELLS = 1 << 24
+
+
+def _region_groups(V: np.ndarray, F: np.ndarray, region_size_m: float) -> tuple:
+    """Group triangles by the region that holds their centroid.
+
+    ``V`` (n,3) float64 vertices, ``F`` (m,3) int64 triangles. The centroid is
+    ``(a + b + c) / 3`` and its region ``floor(centroid / region_size_m)``, as NumPy's
+    ``V[F].mean(axis=1)`` computes it (the same values, so the NumPy path groups alike).
+    Returns ``(ok, order, starts, xyz)``: the triangles in region order (stable: each region's
+    in their order in ``F``), where each region's run starts (one more entry than regions) and
+    the regions' integer coordinates (ascending in x, then y, then z). ``ok`` is False when the
+    regions' bounding box has more than :data:`MAX_REGION_CELLS` cells (nothing else is filled in).
+    """
+    m = F.shape[0]
+    rc = np.empty((m, 3), np.int64)
+    for i in range(m):
+        a = F[i, 0]
+        b = F[i, 1]
+        c = F[i, 2]
+        for k in range(3):
+            rc[i, k] = np.int64(np.floor(((V[a, k] + V[b, k]) + V[c, k]) / 3.0 / region_size_m))
+    empty = np.zeros(0, np.int64)
+    if m == 0:
+        return True, empty, np.zeros(1, np.int64), np.zeros((0, 3), np.int64)
+    lo = rc[0].copy()
+    hi = rc[0].copy()
+    for i in range(m):
+        for k in range(3):
+            lo[k] = min(lo[k], rc[i, k])
+            hi[k] = max(hi[k], rc[i, k])
+    dims = hi - lo + 1
+    n_cells = dims[0] * dims[1] * dims[2]
+    if n_cells > MAX_REGION_CELLS:
+        return False, empty, empty, np.zeros((0, 3), np.int64)
+    lin = np.empty(m, np.int64)
+    counts = np.zeros(n_cells, np.int64)
+    for i in range(m):
+        q = ((rc[i, 0] - lo[0]) * dims[1] + (rc[i, 1] - lo[1])) * dims[2] + (rc[i, 2] - lo[2])
+        lin[i] = q
+        counts[q] += 1
+    n_regions = 0
+    for q in range(n_cells):
+        if counts[q]:
+            n_regions += 1
+    starts = np.zeros(n_regions + 1, np.int64)
+    xyz = np.empty((n_regions, 3), np.int64)
+    slot = np.full(n_cells, -1, np.int64)  # region number of each occupied cell
+    r = 0
+    for q in range(n_cells):
+        if counts[q]:
+            slot[q] = r
+            starts[r + 1] = starts[r] + counts[q]
+            xyz[r, 0] = q // (dims[1] * dims[2]) + lo[0]
+            xyz[r, 1] = (q // dims[2]) % dims[1] + lo[1]
+            xyz[r, 2] = q % dims[2] + lo[2]
+            r += 1
+    fill = starts[:-1].copy()
+    order = np.empty(m, np.int64)
+    for i in range(m):
+        r = slot[lin[i]]
+        order[fill[r]] = i
+        fill[r] += 1
+    return True, order, starts, xyz
+
+
+def _compact_regions(
+    F: np.ndarray, order: np.ndarray, starts: np.ndarray, keep: np.ndarray, n_vertices: int
+) -> tuple:
+    """Each kept region's triangles over its own vertices (as ``np.unique(..., return_inverse)``
+    per region gives them: the region's vertex ids ascending, triangles indexing into them).
+
+    Takes :func:`region_groups`' ``order`` and ``starts``; ``keep`` (bool per region). Returns
+    ``(tri, tri_starts, verts, vert_starts)`` over the kept regions in order: local triangles
+    (k,3), where each region's triangles start, the global vertex ids of each region, where
+    each region's vertices start (both with one more entry than kept regions).
+    """
+    n_regions = starts.shape[0] - 1
+    n_keep = 0
+    n_tri = 0
+    for r in range(n_regions):
+        if keep[r]:
+            n_keep += 1
+            n_tri += starts[r + 1] - starts[r]
+    tri = np.empty((n_tri, 3), np.int64)
+    verts = np.empty(3 * n_tri, np.int64)
+    tri_starts = np.zeros(n_keep + 1, np.int64)
+    vert_starts = np.zeros(n_keep + 1, np.int64)
+    stamp = np.full(n_vertices, -1, np.int64)  # the last region that listed a vertex
+    local = np.empty(n_vertices, np.int64)
+    j = 0
+    t = 0
+    v = 0
+    for r in range(n_regions):
+        if not keep[r]:
+            continue
+        v0 = v
+        for s in range(starts[r], starts[r + 1]):
+            i = order[s]
+            for k in range(3):
+                x = F[i, k]
+                if stamp[x] != r:
+                    stamp[x] = r
+                    verts[v] = x
+                    v += 1
+        verts[v0:v] = np.sort(verts[v0:v])
+        for q in range(v0, v):
+            local[verts[q]] = q - v0
+        for s in range(starts[r], starts[r + 1]):
+            i = order[s]
+            for k in range(3):
+                tri[t, k] = local[F[i, k]]
+            t += 1
+        j += 1
+        tri_starts[j] = t
+        vert_starts[j] = v
+    return tri, tri_starts, verts[:v].copy(), vert_starts
+
+
 if AVAILABLE:
     _jit = numba.njit(cache=True, nogil=True)
     interpolate_world_voxels = _jit(_interpolate_world_voxels)
@@ -393,6 +519,8 @@ if AVAILABLE:
     accumulate_voxels = _jit(_accumulate_voxels)
     block_runs = _jit(_block_runs)
     bounds = _jit(_bounds)
+    region_groups = _jit(_region_groups)
+    compact_regions = _jit(_compact_regions)
 else:  # pragma: no cover
     interpolate_world_voxels = _interpolate_world_voxels
     cell_corners = _cell_corners
@@ -400,6 +528,8 @@ else:  # pragma: no cover
     accumulate_voxels = _accumulate_voxels
     block_runs = _block_runs
     bounds = _bounds
+    region_groups = _region_groups
+    compact_regions = _compact_regions
 
 
 _ready: bool | None = None  # None: not tried yet; False: numba failed here, NumPy it is
@@ -470,3 +600,7 @@ def _compile_all() -> None:
         1e-3,
         1e4,
     )
+    V = np.zeros((3, 3), np.float64)
+    F = np.arange(3, dtype=np.int64).reshape(1, 3)
+    _ok, order, rstarts, _xyz = region_groups(V, F, 0.5)
+    compact_regions(F, order, rstarts, np.ones(rstarts.shape[0] - 1, np.bool_), 3)

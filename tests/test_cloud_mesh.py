@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -162,6 +164,54 @@ def test_incremental_mesh_equals_full_extraction() -> None:
     assert _same_triangles(g.extract_mesh(5.0), g.extract_mesh(5.0, incremental=False))
     g.clear()
     assert len(g.extract_mesh().triangles) == 0
+
+
+def test_compiled_region_split_matches_numpy() -> None:
+    """The compiled split of an extracted mesh into regions gives NumPy's regions exactly (same
+    codes, vertices, triangles, colours, normals), for all regions and for a subset; a mesh
+    spread too wide for dense region counting falls back to NumPy's sort and splits alike."""
+    import open3d as o3d
+
+    from cloud_node import kernels
+    from cloud_node.incremental_mesh import IncrementalMesher
+
+    if not kernels.usable():
+        why = "numba is not installed, is disabled (EDGERECON_NUMBA=0) or cannot compile here"
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{why}: it is a dependency")
+        pytest.skip(f"{why}: only the NumPy path exists")
+    g = GlobalTSDF(VOXEL_M, R, TRUNC_M, block_count=20000)
+    g.fuse(_sphere_blocks(np.array([0.1, -0.2, 1.0]), 0.3), _pose([0.1, 0.2, 0.0], [0.0, 0.0, 0.0]))
+    g.fuse(_sphere_blocks(np.array([0.9, 0.1, 1.2]), 0.25), _pose([0.0, -0.3, 0.1], [0.0, 0.01, 0.0]))
+    legacy = g.extract_mesh(incremental=False)
+    near = o3d.t.geometry.TriangleMesh.from_legacy(legacy)
+    far_legacy = o3d.geometry.TriangleMesh(legacy)
+    far_legacy += o3d.geometry.TriangleMesh(legacy).translate((200.0, 200.0, 200.0))
+    far = o3d.t.geometry.TriangleMesh.from_legacy(far_legacy)
+
+    def split(tm, keep, compiled: bool) -> dict:
+        m = IncrementalMesher(VOXEL_M, R)
+        m.use_kernels = compiled
+        return m._split(tm, keep)
+
+    everything = split(near, None, False)
+    assert len(everything) > 8
+    subset = np.array(sorted(everything)[::3], np.int64)
+    for tm, keep in ((near, None), (near, subset), (far, None)):
+        a, b = split(tm, keep, True), split(tm, keep, False)
+        assert sorted(a) == sorted(b) and (keep is None or sorted(a) == sorted(keep.tolist()))
+        for code, ra in a.items():
+            rb = b[code]
+            for name in ("vertices", "triangles", "colors", "normals"):
+                assert np.array_equal(getattr(ra, name), getattr(rb, name)), (code, name)
+    assert (
+        kernels.region_groups(
+            np.asarray(far.vertex.positions.numpy(), np.float64),
+            far.triangle.indices.numpy().astype(np.int64),
+            VOXEL_M * R * 2,
+        )[0]
+        is False
+    )  # (the wide mesh did go the NumPy way)
 
 
 def test_ply_bytes_read_back_as_the_mesh(tmp_path) -> None:
