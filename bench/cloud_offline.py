@@ -26,7 +26,8 @@ Usage::
 
 ``fuse --fragments F [--repeats 5]`` times the fusion step alone (every fragment resampled into a
 fresh world grid under its edge's pose; no registration, loops or meshing) and prints the best
-and median pass, for comparing resampling code on the same fragments.
+and median pass, for comparing resampling code on the same fragments; ``--mesh-every N`` also
+times the world mesh build (incremental extraction and PLY bytes) after every N fragments.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ import numpy as np
 from cloud_node import kernels
 from cloud_node.fusion import CloudFusion, CloudParams
 from cloud_node.global_model import GlobalTSDF
+from cloud_node.ply import encode_ply
 from edge_node.blocks import dequantise
 from edge_node.cache import fragment_blocks
 from edge_node.pipeline import EdgeParams, EdgePipeline
@@ -345,32 +347,59 @@ def _loop_summary(
 
 
 # ---------------------------------------------------------------------------------- fuse
-def time_fusion(frags: list[Fragment], repeats: int = 5, block_count: int | None = None) -> dict:
+def time_fusion(
+    frags: list[Fragment], repeats: int = 5, block_count: int | None = None, mesh_every: int = 0
+) -> dict:
     """The cloud's fusion step alone: every fragment resampled into one fresh world grid under
     its edge's odometry pose (no registration, loops or meshing), ``repeats`` times; the best
-    and the median pass, in ms for all and per fragment. Dequantising is done before timing."""
+    and the median pass, in ms for all and per fragment. Dequantising is done before timing.
+
+    With ``mesh_every`` N > 0 the world mesh is also built after every N fragments as the cloud
+    builds it (incremental extraction, then the PLY bytes), timed apart from the fusion: the
+    median and the worst build over all passes, and the share of regions re-extracted."""
     if not frags:
         raise OfflineError("no fragments to fuse")
     if repeats < 1:
         raise OfflineError(f"repeats must be at least 1, got {repeats}")
+    if mesh_every < 0:
+        raise OfflineError(f"mesh_every must be 0 (no meshing) or more, got {mesh_every}")
     f0 = frags[0]
     warm_s = kernels.warm_up()
     posed = []
     for f in frags:
         blocks = dequantise(fragment_blocks(f), f.voxel_size_m, f.block_resolution, f.sdf_trunc_m)
         posed.append((blocks, np.asarray(f.T_edge_frag)))
-    passes = []
+    passes: list[float] = []
+    builds: list[float] = []  # ms per mesh build, every pass
+    shares: list[float] = []  # regions re-extracted / regions, per build
+    th = CloudParams().mesh_weight_threshold
     for i in range(repeats):
         grid = GlobalTSDF(
             f0.voxel_size_m, f0.block_resolution, f0.sdf_trunc_m, block_count or CloudParams().block_count
         )
-        t0 = time.perf_counter()
-        for blocks, T in posed:
+        fuse_s = 0.0
+        for j, (blocks, T) in enumerate(posed):
+            t0 = time.perf_counter()
             grid.fuse(blocks, T)
-        passes.append((time.perf_counter() - t0) * 1e3)
+            fuse_s += time.perf_counter() - t0
+            if mesh_every and (j + 1) % mesh_every == 0:
+                t0 = time.perf_counter()
+                encode_ply(grid.extract_mesh_arrays(th))
+                builds.append((time.perf_counter() - t0) * 1e3)
+                st = grid.mesh_stats()
+                shares.append(st["regions_extracted"] / max(1, st["regions"]))
+        passes.append(fuse_s * 1e3)
         print(f"pass {i + 1}/{repeats}: {passes[-1]:.0f} ms", flush=True)
     n = len(frags)
-    return {
+    mesh = {}
+    if builds:
+        mesh = {
+            "mesh_builds": len(builds),
+            "mesh_ms_median": float(np.median(builds)),
+            "mesh_ms_max": max(builds),
+            "mesh_regions_extracted_share_mean": float(np.mean(shares)),
+        }
+    return mesh | {
         "fragments": n,
         "blocks_mean": float(np.mean([len(b) for b, _ in posed])),
         "compiled": kernels.usable(),
@@ -405,9 +434,12 @@ def main(argv: list[str] | None = None) -> int:
     fu = sub.add_parser("fuse", help="time the fusion step alone (fragments into a world grid)")
     fu.add_argument("--fragments", required=True, type=Path, help="make's pickle or a fragments.sqlite")
     fu.add_argument("--repeats", type=int, default=5)
+    fu.add_argument(
+        "--mesh-every", type=int, default=0, help="also time a mesh build after every N fragments"
+    )
     a = ap.parse_args(argv)
     if a.cmd == "fuse":
-        out = time_fusion(load_fragments(a.fragments), a.repeats)
+        out = time_fusion(load_fragments(a.fragments), a.repeats, mesh_every=a.mesh_every)
         print(json.dumps(out, indent=1))
         return 0
     if a.cmd == "make":

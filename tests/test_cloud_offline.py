@@ -49,8 +49,15 @@ def test_fragments_replay_round_robin_and_are_measured(scene, tmp_path) -> None:
     assert t["fragments"] == 8 and t["blocks_mean"] > 0
     assert 0 < t["fuse_ms_best"] <= t["fuse_ms_median"]
     assert t["per_fragment_ms_best"] == pytest.approx(t["fuse_ms_best"] / 8)
+    assert "mesh_builds" not in t
     with pytest.raises(OfflineError, match="repeats"):
         time_fusion(frags, repeats=0)
+    # With mesh builds after every 3 fragments: two builds a pass (after 3 and 6 of the 8).
+    m = time_fusion(frags, repeats=1, mesh_every=3)
+    assert m["mesh_builds"] == 2 and 0 < m["mesh_ms_median"] <= m["mesh_ms_max"]
+    assert 0 < m["mesh_regions_extracted_share_mean"] <= 1
+    with pytest.raises(OfflineError, match="mesh_every"):
+        time_fusion(frags, repeats=1, mesh_every=-1)
     assert main(["fuse", "--fragments", str(path), "--repeats", "1"]) == 0
 
 
