@@ -42,6 +42,7 @@ __all__ = [
     "interpolate_world_voxels",
     "region_groups",
     "surface_cells",
+    "surface_points",
     "warm_up",
 ]
 
@@ -511,6 +512,131 @@ def _compact_regions(
     return tri, tri_starts, verts[:v].copy(), vert_starts
 
 
+MAX_SURFACE_TABLE = 1 << 22  # blocks in a fragment's bounding box, beyond which: Open3D's extraction
+
+
+def _surface_points(
+    keys: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, color: np.ndarray, th: float
+) -> tuple:
+    """Zero-crossing surface points of a block set, as Open3D's ``VoxelBlockGrid.extract_point_cloud``
+    finds them, without holding the interpreter lock (Open3D's holds it throughout: a thread
+    fusing beside it ran 3× slower here).
+
+    ``keys`` (n,3) int32 block coordinates; ``tsdf``/``weight`` (n,R,R,R) float32 in [z,y,x]
+    order; ``color`` (n,R,R,R,3) float32 in 0..255; ``th``: Open3D's weight threshold (a voxel
+    counts when its weight is above it). For every voxel counted and each of its +x, +y, +z
+    neighbours (in its block or the next) counted with the other sign: a point where the
+    distance crosses zero, in voxel units; a normal interpolated between the two voxels'
+    central-difference gradients (a component is 0 where a neighbour's block is missing), then
+    normalised; the colour interpolated, in 0..1. Returns ``(ok, points, normals, colors)``
+    (points in voxels: times the voxel size gives metres), in block, voxel, axis order; ``ok``
+    is False when the blocks' bounding box exceeds :data:`MAX_SURFACE_TABLE` blocks.
+    """
+    n = keys.shape[0]
+    R = tsdf.shape[1]
+    empty = np.zeros((0, 3), np.float32)
+    if n == 0:
+        return True, empty, empty, empty
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    for k in range(3):
+        lo[k] = keys[0, k]
+        hi[k] = keys[0, k]
+    for b in range(n):
+        for k in range(3):
+            lo[k] = min(lo[k], keys[b, k])
+            hi[k] = max(hi[k], keys[b, k])
+    d0 = hi[0] - lo[0] + 3  # a margin of one block each side: neighbours need no bounds test
+    d1 = hi[1] - lo[1] + 3
+    d2 = hi[2] - lo[2] + 3
+    if d0 * d1 * d2 > MAX_SURFACE_TABLE:
+        return False, empty, empty, empty
+    table = np.full(d0 * d1 * d2, -1, np.int64)
+    for b in range(n):
+        table[((keys[b, 0] - lo[0] + 1) * d1 + (keys[b, 1] - lo[1] + 1)) * d2 + (keys[b, 2] - lo[2] + 1)] = b
+    # Each block's 27 neighbours (dx, dy, dz in -1..1), -1 where missing.
+    nb = np.full((n, 27), -1, np.int64)
+    for b in range(n):
+        for dz in range(-1, 2):
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    q = ((keys[b, 0] - lo[0] + 1 + dx) * d1 + (keys[b, 1] - lo[1] + 1 + dy)) * d2 + (
+                        keys[b, 2] - lo[2] + 1 + dz
+                    )
+                    nb[b, (dx + 1) + (dy + 1) * 3 + (dz + 1) * 9] = table[q]
+    points = normals = colors = empty
+    g0 = np.zeros(3, np.float32)
+    g1 = np.zeros(3, np.float32)
+    count = 0
+    for fill in range(2):  # count the points, then make them
+        if fill:
+            points = np.empty((count, 3), np.float32)
+            normals = np.empty((count, 3), np.float32)
+            colors = np.empty((count, 3), np.float32)
+        j = 0
+        for b in range(n):
+            for z in range(R):
+                for y in range(R):
+                    for x in range(R):
+                        if not weight[b, z, y, x] > th:
+                            continue
+                        t0 = tsdf[b, z, y, x]
+                        have_g0 = False
+                        for a in range(3):
+                            bi, xi, yi, zi = _voxel_at(nb, b, x + (a == 0), y + (a == 1), z + (a == 2), R)
+                            if bi < 0:
+                                continue
+                            t1 = tsdf[bi, zi, yi, xi]
+                            if not (weight[bi, zi, yi, xi] > th and t1 * t0 < 0):
+                                continue
+                            if not fill:
+                                count += 1
+                                continue
+                            if not have_g0:
+                                _gradient(tsdf, nb, b, x, y, z, R, g0)
+                                have_g0 = True
+                            _gradient(tsdf, nb, bi, xi, yi, zi, R, g1)
+                            ratio = (0.0 - t0) / (t1 - t0)
+                            points[j, 0] = (keys[b, 0] * R + x) + (ratio if a == 0 else 0.0)
+                            points[j, 1] = (keys[b, 1] * R + y) + (ratio if a == 1 else 0.0)
+                            points[j, 2] = (keys[b, 2] * R + z) + (ratio if a == 2 else 0.0)
+                            nx = (1 - ratio) * g0[0] + ratio * g1[0]
+                            ny = (1 - ratio) * g0[1] + ratio * g1[1]
+                            nz = (1 - ratio) * g0[2] + ratio * g1[2]
+                            norm = np.sqrt(nx * nx + ny * ny + nz * nz) + 1e-5
+                            normals[j, 0] = nx / norm
+                            normals[j, 1] = ny / norm
+                            normals[j, 2] = nz / norm
+                            for c in range(3):
+                                colors[j, c] = (
+                                    (1 - ratio) * color[b, z, y, x, c] + ratio * color[bi, zi, yi, xi, c]
+                                ) / 255.0
+                            j += 1
+    return True, points, normals, colors
+
+
+def _voxel_at(nb: np.ndarray, b: int, x: int, y: int, z: int, R: int) -> tuple:
+    """Voxel (x, y, z) of block ``b``'s lattice, each coordinate in -1..R (one step into a
+    neighbouring block at most): ``(block, x, y, z)`` within that block, block -1 if missing."""
+    ox = 2 if x == R else (0 if x < 0 else 1)
+    oy = 2 if y == R else (0 if y < 0 else 1)
+    oz = 2 if z == R else (0 if z < 0 else 1)
+    if ox == 1 and oy == 1 and oz == 1:
+        return b, x, y, z
+    return nb[b, ox + oy * 3 + oz * 9], x - (ox - 1) * R, y - (oy - 1) * R, z - (oz - 1) * R
+
+
+def _gradient(
+    tsdf: np.ndarray, nb: np.ndarray, b: int, x: int, y: int, z: int, R: int, out: np.ndarray
+) -> None:
+    """Central differences of the distance at voxel (x, y, z) of block ``b`` into ``out``; an
+    axis whose neighbour on either side lies in a missing block gets 0."""
+    for a in range(3):
+        bp, xp, yp, zp = _voxel_at(nb, b, x + (a == 0), y + (a == 1), z + (a == 2), R)
+        bn, xn, yn, zn = _voxel_at(nb, b, x - (a == 0), y - (a == 1), z - (a == 2), R)
+        out[a] = tsdf[bp, zp, yp, xp] - tsdf[bn, zn, yn, xn] if bp >= 0 and bn >= 0 else 0.0
+
+
 if AVAILABLE:
     _jit = numba.njit(cache=True, nogil=True)
     interpolate_world_voxels = _jit(_interpolate_world_voxels)
@@ -521,6 +647,9 @@ if AVAILABLE:
     bounds = _jit(_bounds)
     region_groups = _jit(_region_groups)
     compact_regions = _jit(_compact_regions)
+    _voxel_at = _jit(_voxel_at)
+    _gradient = _jit(_gradient)
+    surface_points = _jit(_surface_points)
 else:  # pragma: no cover
     interpolate_world_voxels = _interpolate_world_voxels
     cell_corners = _cell_corners
@@ -530,6 +659,7 @@ else:  # pragma: no cover
     bounds = _bounds
     region_groups = _region_groups
     compact_regions = _compact_regions
+    surface_points = _surface_points
 
 
 _ready: bool | None = None  # None: not tried yet; False: numba failed here, NumPy it is
@@ -604,3 +734,4 @@ def _compile_all() -> None:
     F = np.arange(3, dtype=np.int64).reshape(1, 3)
     _ok, order, rstarts, _xyz = region_groups(V, F, 0.5)
     compact_regions(F, order, rstarts, np.ones(rstarts.shape[0] - 1, np.bool_), 3)
+    surface_points(np.zeros((1, 3), np.int32), tsdf, weight, color, 0.5)

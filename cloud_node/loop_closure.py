@@ -34,8 +34,9 @@ import open3d as o3d
 from pydantic import BaseModel, Field
 from scipy.spatial import cKDTree
 
+from cloud_node import kernels
 from edge_node.blocks import BlockSet, QuantisedBlocks, dequantise
-from edge_node.fusion import CPU, grid_point_cloud, make_voxel_block_grid
+from edge_node.fusion import CPU, grid_point_cloud, make_voxel_block_grid, open3d_weight_threshold
 from proto import Fragment
 
 _reg = o3d.pipelines.registration
@@ -124,7 +125,10 @@ def fragment_point_cloud(
     """Zero-crossing surface points (with normals) of a fragment's TSDF, in the fragment frame.
 
     Built once per fragment and kept by the caller: loop verification reuses it for every
-    candidate the fragment takes part in.
+    candidate the fragment takes part in. With the compiled kernels, by
+    :func:`cloud_node.kernels.surface_points` (the points Open3D's grid extraction gives, in
+    half its time, and without holding the interpreter lock, which Open3D's holds: the cloud's
+    slow path builds these beside the fast path's fusion); else through an Open3D grid.
     """
     if isinstance(fragment, Fragment):
         q = QuantisedBlocks(fragment.block_keys, fragment.tsdf_q, fragment.weight_q, fragment.color_q)
@@ -135,6 +139,20 @@ def fragment_point_cloud(
         raise LoopClosureError(f"expected a Fragment or BlockSet, got {type(fragment).__name__}")
     if len(blocks) == 0:
         return o3d.geometry.PointCloud()
+    if kernels.usable():  # the same points, without holding the interpreter lock (see kernels)
+        ok, P, N, C = kernels.surface_points(
+            np.ascontiguousarray(blocks.keys, np.int32),
+            np.ascontiguousarray(blocks.tsdf, np.float32),
+            np.ascontiguousarray(blocks.weight, np.float32),
+            np.ascontiguousarray(blocks.color, np.float32),
+            open3d_weight_threshold(weight_threshold),
+        )
+        if ok:
+            pcd = o3d.geometry.PointCloud()
+            pcd.points = o3d.utility.Vector3dVector((P * np.float32(blocks.voxel_size_m)).astype(np.float64))
+            pcd.normals = o3d.utility.Vector3dVector(N.astype(np.float64))
+            pcd.colors = o3d.utility.Vector3dVector(C.astype(np.float64))
+            return pcd
     # The blocks go into a grid as they are (same frame, same lattice): no resampling.
     vbg = make_voxel_block_grid(blocks.voxel_size_m, blocks.block_resolution, len(blocks))
     buf_t, _ = vbg.hashmap().activate(o3d.core.Tensor(blocks.keys.astype(np.int32), device=CPU))

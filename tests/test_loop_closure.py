@@ -8,6 +8,7 @@ relative transforms come from the source's poses.
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -79,6 +80,60 @@ def test_fragment_point_cloud_lies_on_the_scene(scene):
     rc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(scene["src"].scene_mesh()))
     d = rc.compute_distance(o3d.core.Tensor(world.astype(np.float32))).numpy()
     assert np.median(d) < 0.01 and np.percentile(d, 90) < 0.02
+
+
+def _sorted_rows(pcd: o3d.geometry.PointCloud) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    P, N, C = (np.asarray(a) for a in (pcd.points, pcd.normals, pcd.colors))
+    order = np.lexsort(np.round(P, 5).T[::-1])
+    return P[order], N[order], C[order]
+
+
+def test_compiled_surface_points_are_open3ds(scene, monkeypatch):
+    """The compiled zero-crossing extraction gives the points and colours Open3D's grid
+    extraction gives, and the same normals except where a gradient meets a missing block
+    (Open3D then keeps the component of the axis it looked at before); blocks spread too wide
+    for its lookup table go through Open3D."""
+    from cloud_node import kernels
+    from edge_node.blocks import QuantisedBlocks, dequantise
+
+    if not kernels.usable():
+        why = "numba is not installed, is disabled (EDGERECON_NUMBA=0) or cannot compile here"
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{why}: it is a dependency")
+        pytest.skip(f"{why}: only Open3D's extraction is used")
+    frag = scene["db"][40]
+    blocks = dequantise(
+        QuantisedBlocks(frag.block_keys, frag.tsdf_q, frag.weight_q, frag.color_q),
+        frag.voxel_size_m,
+        frag.block_resolution,
+        frag.sdf_trunc_m,
+    )
+    compiled = fragment_point_cloud(blocks)
+    monkeypatch.setattr(kernels, "usable", lambda: False)
+    reference = fragment_point_cloud(blocks)
+    monkeypatch.undo()
+    P, N, C = _sorted_rows(compiled)
+    Pr, Nr, Cr = _sorted_rows(reference)
+    assert len(P) == len(Pr) > 2000
+    np.testing.assert_allclose(P, Pr, atol=1e-6)
+    np.testing.assert_allclose(C, Cr, atol=1e-6)
+    differ = np.abs(N - Nr).max(axis=1) > 1e-5
+    assert differ.mean() < 1e-3
+    # Blocks thousands of blocks apart: no table; Open3D's extraction, the same points.
+    far = dequantise(
+        QuantisedBlocks(
+            np.concatenate([frag.block_keys, frag.block_keys[:1] + 3000]),
+            np.concatenate([frag.tsdf_q, frag.tsdf_q[:1]]),
+            np.concatenate([frag.weight_q, frag.weight_q[:1]]),
+            np.concatenate([frag.color_q, frag.color_q[:1]]),
+        ),
+        frag.voxel_size_m,
+        frag.block_resolution,
+        frag.sdf_trunc_m,
+    )
+    ok, *_ = kernels.surface_points(far.keys.astype(np.int32), far.tsdf, far.weight, far.color, 0.5)
+    assert not ok
+    assert len(fragment_point_cloud(far).points) > len(P)
 
 
 # ------------------------------------------------------------------------------ verification
