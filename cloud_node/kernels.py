@@ -7,11 +7,15 @@ weight products, masks and temporaries per world voxel). One compiled loop does 
 arithmetic per voxel in a single pass and releases the interpreter lock while it runs, so the
 cloud's other threads (the offload worker, the ingest callbacks) are not held up by it.
 Cutting an extracted mesh into the incremental mesher's regions (:mod:`cloud_node.incremental_mesh`)
-is the other such pass: a region per triangle, then each region's own compacted vertices.
+is another such pass: a region per triangle, then each region's own compacted vertices. A
+fragment's zero-crossing surface, which loop verification aligns (:mod:`cloud_node.loop_closure`),
+is compiled for the lock: Open3D's grid extraction holds it throughout, and the slow path builds
+surfaces beside the fast path's fusion.
 
 ``AVAILABLE`` is False where numba cannot be imported or ``EDGERECON_NUMBA=0`` is set, and
 :func:`usable` also where numba cannot compile them here; the callers then use their NumPy
-path, which computes the same values (the tests compare the two).
+path (Open3D's extraction for the surfaces), which computes the same values (the tests compare
+the two).
 Compiled code is cached on disk (numba's ``cache=True``: beside this file, or in
 ``NUMBA_CACHE_DIR``), so only a first run on a machine pays for compiling.
 """
