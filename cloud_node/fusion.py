@@ -514,7 +514,6 @@ class CloudFusion:
             job.vocabulary = Vocabulary.train(job.descriptors, job.n_words, p.kmajority_iterations, p.seed)
         except Exception as e:  # any failure is the job's: apply_train plans it again later
             job.error = f"{type(e).__name__}: {e}"
-
         job.seconds = time.perf_counter() - t0
         return job
 

@@ -422,12 +422,7 @@ def _region_groups(V: np.ndarray, F: np.ndarray, region_size_m: float) -> tuple:
     empty = np.zeros(0, np.int64)
     if m == 0:
         return True, empty, np.zeros(1, np.int64), np.zeros((0, 3), np.int64)
-    lo = rc[0].copy()
-    hi = rc[0].copy()
-    for i in range(m):
-        for k in range(3):
-            lo[k] = min(lo[k], rc[i, k])
-            hi[k] = max(hi[k], rc[i, k])
+    lo, hi = bounds(rc)
     dims = hi - lo + 1
     n_cells = dims[0] * dims[1] * dims[2]
     if n_cells > MAX_REGION_CELLS:
@@ -541,15 +536,7 @@ def _surface_points(
     empty = np.zeros((0, 3), np.float32)
     if n == 0:
         return True, empty, empty, empty
-    lo = np.empty(3, np.int64)
-    hi = np.empty(3, np.int64)
-    for k in range(3):
-        lo[k] = keys[0, k]
-        hi[k] = keys[0, k]
-    for b in range(n):
-        for k in range(3):
-            lo[k] = min(lo[k], keys[b, k])
-            hi[k] = max(hi[k], keys[b, k])
+    lo, hi = bounds(keys.astype(np.int64))  # (int64: the table's size must not overflow)
     d0 = hi[0] - lo[0] + 3  # a margin of one block each side: neighbours need no bounds test
     d1 = hi[1] - lo[1] + 3
     d2 = hi[2] - lo[2] + 3
