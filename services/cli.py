@@ -358,6 +358,27 @@ def bench_security(
     _bench(lambda: run_security_bench(json_out, quiet=quiet))
 
 
+@bench_app.command("gt-consistency")
+def bench_gt_consistency(
+    dataset: Annotated[str, typer.Option("--dataset", "-d", help="TUM-layout folder or 'synthetic:PRESET'")],
+    json_out: Annotated[Path, typer.Option("--json", help="write the figures here")] = Path(
+        "bench-gt-consistency.json"
+    ),
+    pairs: Annotated[int, typer.Option(help="frame pairs of each kind", min=1)] = 30,
+    min_gap: Annotated[int, typer.Option(help="frames between a revisit's two frames", min=2)] = 150,
+    frames: Annotated[int | None, typer.Option(help="use only the first N frames")] = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """How far the dataset's ground-truth poses agree with its depth (ICP from the ground truth)."""
+    from bench.gt_consistency import run_gt_consistency
+
+    _bench(
+        lambda: run_gt_consistency(
+            dataset, json_out, pairs=pairs, min_gap=min_gap, frames=frames, quiet=quiet
+        )
+    )
+
+
 def _bench(fn) -> None:
     from edge_node.sources import SourceError
 
