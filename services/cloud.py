@@ -61,6 +61,7 @@ from services.priority import SessionBoost
 from services.runtime import BLOCK, Node, cpu_load
 
 TRACE_FRAGMENTS = 5000  # the latest fragments whose latency breakdown is kept (cloud_stats.json)
+TIMELINE_STAGES = 5000  # the first main-thread stages kept with their start times (cloud_stats.json)
 
 
 def _set_thread_nice(nice: int) -> None:
@@ -153,6 +154,8 @@ class CloudNode(Node):
         self.slow_busy_s = 0.0
         self.stage_s: dict[str, dict[str, float]] = {}  # main-thread time per stage (cloud_stats.json)
         self.trace: dict[tuple[str, int], list[float]] = {}  # per fragment, see _enqueue
+        self.t_start = time.time()
+        self.timeline: list[tuple[str, float, float]] = []  # (stage, start, seconds), wall clock
 
     # -- ingest (zenoh thread) ---------------------------------------------------------------
     def _reject(self, key: str, reason: str, edge_seq: tuple[str, int] | None) -> None:
@@ -715,6 +718,14 @@ class CloudNode(Node):
         st["fragment_trace_ms"] = {
             f"{e}/{q}": [round((x - tr[0]) * 1e3) for x in tr[1:]] for (e, q), tr in list(self.trace.items())
         }
+        # When each fragment came and what the main thread did when, seconds since this node
+        # started: which stages a fragment waited behind.
+        st["fragment_received_s"] = {
+            f"{e}/{q}": round(tr[0] - self.t_start, 3) for (e, q), tr in list(self.trace.items())
+        }
+        st["main_thread_timeline_s"] = [
+            [name, round(t - self.t_start, 3), round(dt, 3)] for name, t, dt in self.timeline
+        ]
         self.out_dir.mkdir(parents=True, exist_ok=True)
         (self.out_dir / "cloud_stats.json").write_text(json.dumps(st, indent=1, default=str) + "\n")
 
@@ -725,6 +736,8 @@ class CloudNode(Node):
         st["total_s"] += dt
         st["count"] += 1
         st["max_s"] = max(st["max_s"], dt)
+        if len(self.timeline) < TIMELINE_STAGES:
+            self.timeline.append((name, time.time() - dt, dt))
 
     def main_loop(self) -> None:
         assert self.session is not None

@@ -7,6 +7,7 @@ must refuse with a logged reason while it keeps running.
 
 from __future__ import annotations
 
+import itertools
 import json
 import signal
 import subprocess
@@ -165,6 +166,17 @@ def test_two_edges_end_to_end(scene: Path, tmp_path: Path) -> None:
     assert report["cloud"]["fragments_fused"] == n_frags
     lines = [ln for ln in (out / "trajectory.txt").read_text().splitlines() if ln and not ln.startswith("#")]
     assert len(lines) == 120
+    # The cloud's own figures: every fragment's receipt and latency breakdown, and a timeline of
+    # its main thread's stages (start after the node's start, duration) that ends with a mesh.
+    cs = json.loads((out / "cloud_stats.json").read_text())
+    assert len(cs["fragment_received_s"]) == len(cs["fragment_trace_ms"]) == n_frags
+    assert all(len(v) == 4 and v == sorted(v) for v in cs["fragment_trace_ms"].values())
+    tl = cs["main_thread_timeline_s"]
+    assert {"fuse", "mesh"} <= {name for name, _, _ in tl}
+    assert all(t >= 0 and dt >= 0 for _, t, dt in tl)
+    starts = [t for _, t, _ in tl]
+    assert all(b >= a - 0.002 for a, b in itertools.pairwise(starts))  # one thread, in turn
+    assert min(cs["fragment_received_s"].values()) <= tl[0][1] + tl[0][2]
     for e in report["per_edge"].values():
         assert e["fps"] > 0 and e["frame_ms_p95"] >= e["frame_ms_p50"] > 0
         assert e["energy_source"] == "modelled" and e["energy_j"] > 0
