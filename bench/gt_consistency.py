@@ -42,7 +42,9 @@ def run_gt_consistency(
     ``{"dataset", "frames", "kinds": {kind: {"summary": {...}, "pairs": [...]}}}``."""
     console = console or Console(stderr=True, quiet=quiet)
     if pairs < 1 or min_gap < 2 or fragment_gap < 1:
-        raise BenchError(f"--pairs, --min-gap and the fragment gap must be positive, got {pairs}, {min_gap}")
+        raise BenchError(
+            f"need --pairs >= 1, --min-gap >= 2, a fragment gap >= 1; got {pairs}, {min_gap}, {fragment_gap}"
+        )
     src = open_frames(dataset, frames)
     _, T_gt = src.ground_truth()
     if len(T_gt) != len(src):
