@@ -27,6 +27,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial.transform import Rotation
 
 __all__ = [
     "ConsistencyError",
@@ -63,7 +64,9 @@ class PairCheck:
 
 
 def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+    # The rotation vector's magnitude, as evaluation.trajectory.rpe measures it (arccos of the
+    # trace loses precision near 0, where the shifts of exact poses are).
+    return float(np.degrees(Rotation.from_matrix(R).magnitude()))
 
 
 def _check_poses(T_world_cam: np.ndarray) -> np.ndarray:
