@@ -3,7 +3,8 @@
 For three kinds of frame pairs (``evaluation.gt_consistency`` explains the check):
 
 * ``adjacent``: a frame apart, the noise floor of the check on this data;
-* ``fragment``: ``fragment_gap`` frames apart (an edge's fragment is 20 frames);
+* ``fragment``: ``fragment_gap`` frames apart (default: the first and last frame of an edge's
+  fragment, ``EdgeParams().fragment_frames - 1``);
 * ``revisit``: at least ``min_gap`` frames apart and posed within 0.3 m / 15° by the ground
   truth: the camera came back, which is what a loop closure measures.
 
@@ -21,6 +22,7 @@ from rich.console import Console
 from rich.table import Table
 
 from bench.common import BenchError, json_safe, open_frames, progress_bar, write_json
+from edge_node.pipeline import EdgeParams
 from evaluation.gt_consistency import check_pair, gap_pairs, revisit_pairs, summarise
 
 __all__ = ["run_gt_consistency"]
@@ -32,7 +34,7 @@ def run_gt_consistency(
     *,
     pairs: int = 30,
     min_gap: int = 150,
-    fragment_gap: int = 19,
+    fragment_gap: int | None = None,
     frames: int | None = None,
     seed: int = 0,
     quiet: bool = False,
@@ -41,6 +43,8 @@ def run_gt_consistency(
     """Check ``pairs`` pairs of each kind; print a table, write ``json_out``, return the figures:
     ``{"dataset", "frames", "kinds": {kind: {"summary": {...}, "pairs": [...]}}}``."""
     console = console or Console(stderr=True, quiet=quiet)
+    if fragment_gap is None:
+        fragment_gap = EdgeParams().fragment_frames - 1
     if pairs < 1 or min_gap < 2 or fragment_gap < 1:
         raise BenchError(
             f"need --pairs >= 1, --min-gap >= 2, a fragment gap >= 1; got {pairs}, {min_gap}, {fragment_gap}"

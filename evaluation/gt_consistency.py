@@ -29,6 +29,8 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from evaluation.pseudo_gt import PseudoGtError, backproject_depth
+
 __all__ = [
     "ConsistencyError",
     "PairCheck",
@@ -120,13 +122,11 @@ def gap_pairs(n_frames: int, gap: int, n_pairs: int) -> list[tuple[int, int]]:
 def _cloud(
     depth_m: np.ndarray, K: np.ndarray, voxel_m: float, depth_max_m: float
 ) -> o3d.t.geometry.PointCloud:
-    depth = np.ascontiguousarray(depth_m, dtype=np.float32)
-    if depth.ndim != 2:
-        raise ConsistencyError(f"depth must be a 2-D image in metres, got shape {depth.shape}")
-    img = o3d.t.geometry.Image(_o3c.Tensor(depth))
-    pc = o3d.t.geometry.PointCloud.create_from_depth_image(
-        img, _o3c.Tensor(K), depth_scale=1.0, depth_max=depth_max_m, stride=2
-    )
+    try:
+        pts = backproject_depth(depth_m, K, np.eye(4), stride_px=2, max_depth_m=depth_max_m)
+    except PseudoGtError as e:
+        raise ConsistencyError(str(e)) from e
+    pc = o3d.t.geometry.PointCloud(_o3c.Tensor(np.ascontiguousarray(pts, dtype=np.float32)))
     if len(pc.point.positions) >= 100:
         pc = pc.voxel_down_sample(voxel_m)
     if len(pc.point.positions) < 100:

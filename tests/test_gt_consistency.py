@@ -92,7 +92,7 @@ def test_bench_writes_every_kind_of_pair(tmp_path):
 def test_7scenes_ground_truth_disagrees_with_its_depth_at_revisits():
     """The finding docs/ARCHITECTURE.md builds on: 7-Scenes' KinectFusion poses put revisited
     places centimetres away from where their depth images fit (30 pairs: median 4.1 cm, 27 of
-    30 fit better after ICP), while adjacent frames agree (1 of 30)."""
+    30 fit better after ICP), while adjacent frames agree (2 of 30)."""
     from tests.datadir import require_sequence
 
     src = open_source(str(require_sequence()))
