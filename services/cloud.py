@@ -241,10 +241,6 @@ class CloudNode(Node):
         new = self.store.put(edge_id, seq, data)  # the opened bytes: one format in the store
         if new:
             self._note_stored(frag)
-        assert self.session is not None
-        ack = Ack(edge_id=edge_id, seq=seq, status="stored" if new else "duplicate")
-        self.session.put(self.keys.ack(edge_id), encode(ack), congestion_control=BLOCK)
-        if new:
             self._enqueue(frag, t_recv)
         else:
             self.duplicates += 1
@@ -253,6 +249,15 @@ class CloudNode(Node):
                 with self._lock:
                     self._ends.append((edge_id, seq, frag.frames_total))
                     self._stored_ends.setdefault(edge_id, seq)
+        # The ack last: once the edge has it, the fragment (or its replayed end) is durable and
+        # queued for fusion. A duplicate is never queued, so queueing after the ack would leave a
+        # fragment stored but unfused until a restart whenever the ack's put failed.
+        assert self.session is not None
+        ack = Ack(edge_id=edge_id, seq=seq, status="stored" if new else "duplicate")
+        try:
+            self.session.put(self.keys.ack(edge_id), encode(ack), congestion_control=BLOCK)
+        except zenoh.ZError as e:  # the edge re-sends it, and is acked as a duplicate
+            self.log.warning("ack for %s/%d not sent: %s", edge_id, seq, e)
 
     def _note_stored(self, frag: Fragment) -> None:
         if not len(frag.frame_indices):
@@ -304,7 +309,7 @@ class CloudNode(Node):
     def _enqueue(self, frag: Fragment, t_recv: float) -> None:
         """A stored fragment for the main thread: in memory if the inbox has room (and nothing
         waits before it), else as a key in the backlog, read back from the store later."""
-        # Where a fragment's latency goes: received, stored + acked, fused (start, end), meshed.
+        # Where a fragment's latency goes: received, stored (acked next), fused (start, end), meshed.
         self.trace[(frag.edge_id, frag.seq)] = [t_recv, time.time()]
         if len(self.trace) > TRACE_FRAGMENTS:
             with contextlib.suppress(StopIteration, KeyError, RuntimeError):

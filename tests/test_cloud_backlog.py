@@ -95,6 +95,47 @@ def test_a_replayed_stream_end_on_a_stored_seq_completes_the_stream(tmp_path: Pa
     again.store.close()
 
 
+def test_the_ack_goes_out_only_after_the_fragment_is_durable_and_queued(tmp_path: Path) -> None:
+    """When the edge reads an ack, the fragment (or a replayed stream end) is in the store and
+    in the fusion queue; an ack that cannot be sent loses nothing: the edge's re-send is acked
+    as a duplicate and the fragment, queued the first time, is fused once."""
+    import zenoh
+
+    from proto import Ack, decode
+
+    node = _node(tmp_path)
+    seen: list[tuple[str, bool, bool, int]] = []  # (status, stored, queued, ends stored) at the ack
+
+    class Session:
+        fail = True
+
+        def put(self, key: str, payload: bytes, **_: object) -> None:
+            ack = decode(payload, Ack)
+            ends = sum(1 for _ in node.store.iter_ends())
+            seen.append((ack.status, node.store.contains(ack.edge_id, ack.seq), not node.inbox.empty(), ends))
+            if Session.fail:
+                Session.fail = False
+                raise zenoh.ZError("link down")
+
+    class Sample:
+        def __init__(self, data: bytes) -> None:
+            self.payload = zenoh.ZBytes(data)
+
+    node.session = Session()  # type: ignore[assignment]
+    f0 = make_fragment(seq=0, final=False, frames_total=None)
+    edge = f0.edge_id
+    node._ingest_fragment(Sample(encode(f0)), "k/0", edge, 0, 0.0)  # type: ignore[arg-type]
+    node._ingest_fragment(Sample(encode(f0)), "k/0", edge, 0, 0.0)  # type: ignore[arg-type]
+    assert seen == [("stored", True, True, 0), ("duplicate", True, True, 0)]
+    assert node.inbox.qsize() == 1 and node.duplicates == 1
+    # A replayed end on a stored seq: recorded before the duplicate's ack.
+    node._ingest_fragment(
+        Sample(encode(make_fragment(seq=0, final=True, frames_total=10))), "k/0", edge, 0, 0.0
+    )  # type: ignore[arg-type]
+    assert seen[-1] == ("duplicate", True, True, 1)
+    node.store.close()
+
+
 def test_a_replayed_end_before_the_stored_stream_ends_keeps_what_is_stored(tmp_path: Path) -> None:
     """The stopped run's peer fused more fragments than the replay made: the stream ends at the
     last fragment stored in a row, not at the replay's final seq (nothing stored past the end)."""
