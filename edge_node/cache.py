@@ -105,10 +105,21 @@ class BlockCache:
     def __len__(self) -> int:
         return len(self._where)
 
+    def _evict_before(self, first_seq: int) -> None:
+        """Forget the blocks of every fragment before ``first_seq``."""
+        while self._by_seq and self._by_seq[0][0] < first_seq:
+            _, old = self._by_seq.popleft()
+            for d in old:
+                self._where.pop(d, None)
+
     def split(self, seq: int, q: QuantisedBlocks) -> CacheSplit:
         """Look every block of fragment ``seq`` up, record the ones it sends, return the split."""
         if self._by_seq and seq <= self._by_seq[-1][0]:
             raise ValueError(f"fragment seq {seq} is not after the last cached seq {self._by_seq[-1][0]}")
+        # Forget what is out of the window before looking up, not only after: where the seqs
+        # jump (an offload session made the fragments between), a block must not be referenced
+        # in a fragment that left the window, which the cloud keeps no longer.
+        self._evict_before(seq - self.window_fragments)
         digests = block_digests(q)
         n = len(digests)
         hit = np.zeros(n, bool)
@@ -136,10 +147,7 @@ class BlockCache:
                 self._where[d] = (int(seq), (int(k[0]), int(k[1]), int(k[2])))
                 sent.append(d)
         self._by_seq.append((int(seq), sent))
-        while self._by_seq and self._by_seq[0][0] <= seq - self.window_fragments:
-            _, old = self._by_seq.popleft()
-            for d in old:
-                self._where.pop(d, None)
+        self._evict_before(seq + 1 - self.window_fragments)  # memory bounded by the window
         keep = np.flatnonzero(send_mask)
         rm = np.flatnonzero(~send_mask)
         return CacheSplit(

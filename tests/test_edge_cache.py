@@ -142,6 +142,19 @@ def test_window_forgets_old_fragments_and_never_chains_references() -> None:
         cache.split(4, _blocks([(5, 0, 0)], [1]))
 
 
+def test_a_jump_in_seqs_references_nothing_older_than_the_window() -> None:
+    """After an offload session the edge's next fragment number jumps (the fragments between were
+    made elsewhere): a block it still holds from before the jump is sent, not referenced to a
+    fragment the window (and the cloud's reference window) has left."""
+    cache = BlockCache(window_fragments=4)
+    for seq in range(10):
+        cache.split(seq, _blocks([(seq, 0, 0)], [seq]))
+    s50 = cache.split(50, _blocks([(50, 0, 0), (51, 0, 0)], [9, 6]))
+    assert s50.hits == 0 and len(s50.send.keys) == 2 and len(s50.ref_keys) == 0
+    assert cache.split(53, _blocks([(53, 0, 0)], [9])).ref_src_seq.tolist() == [50]  # 3 back: in
+    assert len(cache) == 2  # fragment 50's two blocks; the ones from before the jump are gone
+
+
 def test_counting_without_references_sends_everything() -> None:
     cache = BlockCache(window_fragments=4, send_references=False)
     cache.split(0, _blocks([(0, 0, 0)], [3]))
