@@ -24,6 +24,7 @@ import contextlib
 import json
 import os
 import queue
+import sqlite3
 import threading
 import time
 from pathlib import Path
@@ -111,6 +112,7 @@ class CloudNode(Node):
         self.fragments_backlogged = 0
         self.rejected = 0
         self.duplicates = 0
+        self.store_errors = 0  # received fragments the store failed to take (never acked)
         self.last_reject_reason = ""
         self.reloaded = 0
         self.mesh_seq = 0
@@ -238,7 +240,12 @@ class CloudNode(Node):
         if frag.edge_id != edge_id or frag.seq != seq:
             self._reject(key, f"payload is {frag.edge_id}/{frag.seq} but the key says {edge_id}/{seq}", None)
             return
-        new = self.store.put(edge_id, seq, data)  # the opened bytes: one format in the store
+        try:
+            new = self.store.put(edge_id, seq, data)  # the opened bytes: one format in the store
+        except (sqlite3.Error, OSError) as e:  # not stored, so not acked: the edge re-sends it
+            self.store_errors += 1
+            self.log.error("fragment %s/%d not stored (%s): not acknowledged", edge_id, seq, e)
+            return
         if new:
             self._note_stored(frag)
             self._enqueue(frag, t_recv)
@@ -875,10 +882,12 @@ class CloudNode(Node):
             "sealing": self.seal_key is not None,
             "open_ms_total": self.open_s * 1e3,
             "fragments_duplicate": self.duplicates,
+            "fragments_store_errors": self.store_errors,
             "fragments_reloaded": self.reloaded,
             "frames_offloaded_received": self.workers.frames_received,
             "frames_offloaded_rejected": self.frames_rejected + self.workers.frames_rejected,
             "frames_offloaded_stale": self.workers.stale_packets,
+            "offload_fragments_failed": self.workers.fragments_failed,
             "frames_offloaded_via_peer": self.frames_via_peer,
             "offload_frame_ms_p50": float(np.median(self.workers.frame_ms))
             if self.workers.frame_ms

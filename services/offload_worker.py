@@ -32,6 +32,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from edge_node.offload import FrameDecodeError, decode_frame
 from edge_node.pipeline import EdgeParams, EdgePipeline
 from proto import Fragment, FramePacket, OffloadDone, OffloadEnd, OffloadProgress
@@ -52,6 +54,13 @@ class OffloadSession:
     # the rest itself instead of the map having a hole.
     broken: bool = False
     packets_refused: int = 0
+    # The last point the origin holds as durable: (packets before it, the next fragment's seq,
+    # the pose of the frame before it), from the last OffloadProgress sent; None before one.
+    durable: tuple[int, int, np.ndarray] | None = None
+    # A fragment could not be handed on (the store failed, it did not encode): the session
+    # takes in nothing more and its end sends the origin back to ``durable``, to re-make it.
+    failed: bool = False
+    start_seq: int = 0  # the session's first fragment number
 
 
 class OffloadWorkers:
@@ -80,6 +89,7 @@ class OffloadWorkers:
         self.frames_received = 0
         self.frames_rejected = 0
         self.stale_packets = 0  # packets of a session older than the one open for their origin
+        self.fragments_failed = 0  # fragments on_fragment refused (their frames go back to the origin)
         self.frame_ms: list[float] = []  # wall ms per tracked-and-fused frame (latency)
         # The same and the wall ms per whole packet (decoding too), leaving out each session's
         # first WARMUP_PACKETS: a session's start (its pipeline made, the first step seeded from
@@ -146,7 +156,7 @@ class OffloadWorkers:
         if starts:
             pipeline = EdgePipeline(edge_id, frame.intrinsics, self.params)
             w = self.sessions[edge_id] = OffloadSession(pkt.session, pipeline)
-            pipeline.next_seq = pkt.fragment_seq_start or 0
+            pipeline.next_seq = w.start_seq = pkt.fragment_seq_start or 0
             if pkt.T_edge_cam_ref is not None:
                 pipeline.resume(
                     frame.color, frame.depth_m, pkt.T_edge_cam_ref, pipeline.next_seq, frame.index
@@ -196,19 +206,40 @@ class OffloadWorkers:
         if pkt.seq >= WARMUP_PACKETS:
             self.steady_frame_ms.append(self.frame_ms[-1])
         for frag in frags:
-            self.on_fragment(frag)
+            if not self._hand_on(w, edge_id, frag):
+                return None
         if not frags:
             return None
         # A fragment closes when the next frame arrives (or, over the block budget, just before
         # it is fused): it holds the packets before this one.
         last = frags[-1]
+        T_last = last.T_edge_frag @ last.T_frag_cam[-1]
+        w.durable = (pkt.seq, last.seq + 1, T_last)
         return OffloadProgress(
             edge_id=edge_id,
             session=w.session,
             fragment_seq=last.seq,
             packets_before=pkt.seq,
-            T_edge_cam_last=last.T_edge_frag @ last.T_frag_cam[-1],
+            T_edge_cam_last=T_last,
         )
+
+    def _hand_on(self, w: OffloadSession, edge_id: str, frag: Fragment) -> bool:
+        """``on_fragment``; False, with the session marked failed, when it raised: no progress
+        is sent past the fragment, so the origin keeps its frames and re-makes it."""
+        try:
+            self.on_fragment(frag)
+            return True
+        except Exception:  # the store, the encoder: the frames must not be lost with it
+            self.log.exception(
+                "offload session %d of %s: fragment %d not handed on; the origin re-processes "
+                "its frames from the last durable point",
+                w.session,
+                edge_id,
+                frag.seq,
+            )
+            w.failed = w.broken = True
+            self.fragments_failed += 1
+            return False
 
     def end(self, end: OffloadEnd) -> OffloadDone:
         """Close a session: flush (or finish, at the end of the stream) its open fragment."""
@@ -253,9 +284,12 @@ class OffloadWorkers:
                 end.frames_sent,
             )
         p = w.pipeline
-        frag = p.finish(frames_total=end.frames_total) if end.end_of_stream and not missing else p.flush()
-        if frag is not None:
-            self.on_fragment(frag)
+        if not w.failed:
+            frag = p.finish(frames_total=end.frames_total) if end.end_of_stream and not missing else p.flush()
+            if frag is not None:
+                self._hand_on(w, end.edge_id, frag)
+        if w.failed:
+            return self._failed_done(w, end)
         del self.sessions[end.edge_id]
         self._last_next_seq[end.edge_id] = p.next_seq
         done = OffloadDone(
@@ -267,5 +301,23 @@ class OffloadWorkers:
             packets_processed=w.next_packet,
             T_edge_cam_last=p.T_edge_cam_last,
         )
+        self._last_done[end.edge_id] = done
+        return done
+
+    def _failed_done(self, w: OffloadSession, end: OffloadEnd) -> OffloadDone:
+        """The end of a session whose fragment was not handed on: the origin resumes from the
+        last progress it got (with no pose, before any: from where the session started)."""
+        del self.sessions[end.edge_id]
+        packets, next_seq, T = w.durable if w.durable is not None else (0, w.start_seq, None)
+        done = OffloadDone(
+            edge_id=end.edge_id,
+            session=end.session,
+            next_fragment_seq=next_seq,
+            frames_processed=0,
+            frames_lost=max(0, end.frames_sent - packets),
+            packets_processed=packets,
+            T_edge_cam_last=T,
+        )
+        self._last_next_seq[end.edge_id] = next_seq
         self._last_done[end.edge_id] = done
         return done

@@ -99,6 +99,8 @@ def test_the_ack_goes_out_only_after_the_fragment_is_durable_and_queued(tmp_path
     """When the edge reads an ack, the fragment (or a replayed stream end) is in the store and
     in the fusion queue; an ack that cannot be sent loses nothing: the edge's re-send is acked
     as a duplicate and the fragment, queued the first time, is fused once."""
+    import sqlite3
+
     import zenoh
 
     from proto import Ack, decode
@@ -133,6 +135,19 @@ def test_the_ack_goes_out_only_after_the_fragment_is_durable_and_queued(tmp_path
         Sample(encode(make_fragment(seq=0, final=True, frames_total=10))), "k/0", edge, 0, 0.0
     )  # type: ignore[arg-type]
     assert seen[-1] == ("duplicate", True, True, 1)
+    # The store failing (a disk error): nothing acked, nothing queued; the re-send is stored.
+    f1 = make_fragment(seq=1, final=False, frames_total=None)
+    real_put = node.store.put
+
+    def failing_put(*_: object) -> bool:
+        raise sqlite3.OperationalError("disk I/O error")
+
+    node.store.put = failing_put  # type: ignore[method-assign]
+    node._ingest_fragment(Sample(encode(f1)), "k/1", edge, 1, 0.0)  # type: ignore[arg-type]
+    assert len(seen) == 3 and node.store_errors == 1 and node.inbox.qsize() == 1
+    node.store.put = real_put  # type: ignore[method-assign]
+    node._ingest_fragment(Sample(encode(f1)), "k/1", edge, 1, 0.0)  # type: ignore[arg-type]
+    assert seen[-1] == ("stored", True, True, 1) and node.inbox.qsize() == 2
     node.store.close()
 
 

@@ -144,9 +144,12 @@ class FakeCloud:
         kill_after_packets: int | None,
         lose_packets: range = range(0),
         cut_after_packets: int | None = None,
+        fail_store_seq: int | None = None,
     ) -> None:
         self.bus, self.keys, self.params = bus, keys, params
         self.store: dict[tuple[str, int], Fragment] = {}
+        # The first offloaded fragment with this seq is not stored (a disk error): it raises.
+        self.fail_store_seq = fail_store_seq
         self.kill_after_packets = kill_after_packets
         # Frame packets (by seq, the reference frame aside) lost on the way, the target alive
         # and its liveliness never lost: what a router outage does to a client's puts.
@@ -165,6 +168,9 @@ class FakeCloud:
         self._thread.start()
 
     def _own(self, frag: Fragment) -> None:
+        if frag.seq == self.fail_store_seq:
+            self.fail_store_seq = None
+            raise OSError("disk I/O error")
         self.store.setdefault((frag.edge_id, frag.seq), frag)
 
     def _on_fragment(self, sample: _Sample) -> None:
@@ -263,6 +269,7 @@ def _run_edge(
     cut_after_packets: int | None = None,
     realtime: bool = False,
     relay: tuple[int, int] | None = None,
+    fail_store_seq: int | None = None,
 ) -> tuple[EdgeNode, FakeCloud]:
     s = Settings()
     s.edge.realtime = realtime
@@ -271,7 +278,9 @@ def _run_edge(
     s.edge.ack_timeout_s = 0.3
     s.edge.params.fragment_frames = 5
     bus = FakeBus()
-    cloud = FakeCloud(bus, Keys(s.site), s.edge.params, kill_after_packets, lose_packets, cut_after_packets)
+    cloud = FakeCloud(
+        bus, Keys(s.site), s.edge.params, kill_after_packets, lose_packets, cut_after_packets, fail_store_seq
+    )
     edge = EdgeNode(s)
     edge.placement = "cloud"  # as if the scheduler said so (no decision time: never stale)
     if relay is not None:  # (frame packets it forwards, messages it swallows before its token goes)
@@ -366,6 +375,21 @@ def test_frames_lost_on_the_way_are_reprocessed_at_the_edge(
     assert st["fragments_unacked"] == 0 and st["replay_kept"] == 0
 
 
+@pytest.mark.parametrize("fail_seq", [0, 2])
+def test_a_fragment_the_cloud_could_not_store_is_made_again_by_the_edge(
+    small_scene: Path, tmp_path: Path, fail_seq: int
+) -> None:
+    """The cloud's store fails on one offloaded fragment (its first, or a later one): no progress
+    goes past it, the session takes in nothing more, and its end sends the edge back to the last
+    durable point, from where it re-makes the fragment itself. Every frame once."""
+    edge, cloud = _run_edge(small_scene, tmp_path, kill_after_packets=None, fail_store_seq=fail_seq)
+    _check_stream(cloud, SMALL_FRAMES)
+    st = edge.stats()
+    assert cloud.fail_store_seq is None and cloud.workers.fragments_failed == 1
+    assert st["offload_fallbacks"] == 1 and st["frames_replayed"] > 0, st
+    assert st["fragments_unacked"] == 0 and st["replay_kept"] == 0
+
+
 def test_an_edge_cut_off_from_its_router_fuses_locally_until_it_is_back(
     small_scene: Path, tmp_path: Path
 ) -> None:
@@ -438,6 +462,31 @@ def test_progress_names_the_packets_each_fragment_holds() -> None:
         assert np.allclose(p.T_edge_cam_last, frag.T_edge_frag @ frag.T_frag_cam[-1])
         assert p.session == 3 and p.edge_id == "edge0"
     assert decode(encode(progress[0]), OffloadProgress) == progress[0]
+
+
+def test_a_fragment_not_handed_on_ends_the_session_at_the_last_progress() -> None:
+    cfg = SyntheticConfig.from_preset("room", frames=12, laps=0.2, width=160, height=120, fps_hz=10.0)
+    from edge_node.offload import encode_frame
+
+    got: list[Fragment] = []
+
+    def store(frag: Fragment) -> None:
+        if frag.seq == 8:
+            raise OSError("disk full")
+        got.append(frag)
+
+    w = OffloadWorkers(EdgeParams(fragment_frames=4), store, logging.getLogger("t"))
+    outs = []
+    for i, frame in enumerate(SyntheticSource(cfg)):
+        pkt = encode_frame(frame, "edge0", i, session=3, fragment_seq_start=7 if i == 0 else None)
+        outs.append(w.handle(pkt))
+    progress = [o for o in outs if isinstance(o, OffloadProgress)]
+    assert [(p.fragment_seq, p.packets_before) for p in progress] == [(7, 4)]  # none past 8
+    assert w.fragments_failed == 1 and w.sessions["edge0"].packets_refused == 12 - 9
+    done = w.handle(OffloadEnd(edge_id="edge0", session=3, frames_sent=12, end_of_stream=True))
+    assert (done.next_fragment_seq, done.packets_processed, done.frames_lost) == (8, 4, 8)
+    assert np.allclose(done.T_edge_cam_last, progress[0].T_edge_cam_last)
+    assert [f.seq for f in got] == [7] and "edge0" not in w.sessions  # nothing flushed after it
 
 
 def test_busy_time_is_thread_cpu_not_wall_nor_the_fragment_callback() -> None:
