@@ -209,6 +209,7 @@ class FrameToFrameTracker:
         self._method = _METHODS[self.params.method]
         self._prev: _Keyframe | None = None
         self._keyframe: _Keyframe | None = None
+        self._T_start = np.eye(4)  # the first frame's pose (see start_at)
         self._velocity = np.eye(4)  # T_prev_cur of one camera frame, from the last good step
         self._lost_streak = 0
         self._prev_index: int | None = None  # the source frame index of the reference, if known
@@ -249,6 +250,16 @@ class FrameToFrameTracker:
         self._fitness_ref = None
         self.frames = max(self.frames, 1)
         self._force_seed = True  # no velocity to predict from: seed the next step from features
+
+    def start_at(self, T_world_cam: np.ndarray) -> None:
+        """Pose the first frame at ``T_world_cam`` instead of the identity (a stream that goes on
+        after a break with no frame to track from: a camera's edge restarted)."""
+        if self._prev is not None:
+            raise RuntimeError("start_at is for a track that has no frame yet; use reset")
+        T = np.asarray(T_world_cam, np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"T_world_cam must be a finite 4x4 matrix, got shape {T.shape}")
+        self._T_start = T.copy()
 
     def _odometry(
         self, src: o3d.t.geometry.RGBDImage, dst: o3d.t.geometry.RGBDImage, T_dst_src0: np.ndarray
@@ -321,7 +332,7 @@ class FrameToFrameTracker:
         rgbd = to_rgbd_image(color, depth_m)
         self.frames += 1
         if self._prev is None:
-            T = np.eye(4)
+            T = self._T_start.copy()
             self._prev = self._keyframe = _Keyframe(rgbd, T, color, depth_m)
             self._prev_index = index
             return TrackResult(T, True, 1.0, 0.0, keyframe=True)

@@ -405,6 +405,15 @@ class EdgePipeline:
         self.T_edge_cam_last = np.asarray(T_edge_cam, np.float64).copy()
         self._next_seq = int(next_seq)
 
+    def start_at(self, T_edge_cam: np.ndarray, next_seq: int) -> None:
+        """Go on with a stream whose last frame is gone (a live camera's edge restarted): the
+        first frame is posed at ``T_edge_cam`` and fused as usual, into fragment ``next_seq``."""
+        if self._open is not None or self.stats.frames:
+            raise RuntimeError("start_at is for a pipeline that has processed no frame")
+        self.tracker.start_at(T_edge_cam)
+        self.T_edge_cam_last = np.asarray(T_edge_cam, np.float64).copy()
+        self._next_seq = int(next_seq)
+
     def _close(self, final: bool, frames_total: int | None = None) -> Fragment:
         """Close the open fragment now, in this thread."""
         frag, vol = self._open, self.volume

@@ -68,8 +68,10 @@ class EdgeSection(BaseModel):
     drain_timeout_s: float = Field(120.0, gt=0)
     resume_from_cloud: bool = Field(
         True,
-        description="a recording: ask the cloud at start how far this edge's stream is stored and go "
-        "on after its last stored frame (a restarted edge), instead of from frame 0",
+        description="ask the cloud at start how far this edge's stream is stored (a restarted edge): "
+        "a recording or replay goes on after its last stored frame instead of from frame 0; a "
+        "camera numbers its fragments and frames on after the stored ones, its first frame posed "
+        "where the last stored one was",
     )
     resume_timeout_s: float = Field(
         30.0,

@@ -312,6 +312,7 @@ class EdgeNode(Node):
         self.frames_done = 0
         self.frames_seen = 0
         self.frames_resumed = 0  # frames skipped at start: the cloud had them stored
+        self.stream_continued = False  # a camera's stream went on after the stored fragments
         self.frames_dropped = 0
         self.raw_rgbd_bytes = 0
         self.t_run_start = time.time()
@@ -821,9 +822,10 @@ class EdgeNode(Node):
 
     def _stored_head(self) -> StreamHead | None:
         """Where this edge's stream stands in the cloud's store (``edge.resume_from_cloud``):
-        None to start from frame 0 (nothing stored, a live source, or no answer in time)."""
+        None to start from frame 0 (nothing stored, or no answer in time). A recording (or a
+        replay) skips the stored frames; a camera goes on after them (``_continue_live``)."""
         es = self.settings.edge
-        if es.serve_only or self.live or not es.resume_from_cloud or self.session is None:
+        if es.serve_only or not es.resume_from_cloud or self.session is None:
             return None
         head: StreamHead | None = None
         try:
@@ -836,6 +838,8 @@ class EdgeNode(Node):
             return None
         if head is None or head.next_seq == 0 or head.edge_id != self.node_id:
             return None
+        if self.live and not self.source.repeats_on_restart:
+            return head  # a camera's new frames: see _continue_live
         if head.final:
             self.log.info("stream already complete in the cloud's store (%d fragments)", head.next_seq)
         else:
@@ -843,6 +847,33 @@ class EdgeNode(Node):
                 "resuming after frame %d: %d fragments already stored", head.last_frame_index, head.next_seq
             )
         return head
+
+    def _continue_live(self, head: StreamHead) -> int:
+        """A camera's edge started again while the cloud holds its stream's first fragments:
+        go on after them instead of numbering from 0 again (the cloud would take the new
+        fragments for re-sent copies of the stored ones, and drop them). Nothing links the new
+        frames to the stored ones, so the first is posed where the last stored one was: right
+        for a camera that did not move while its edge was down, and off by the motion if it did.
+        Frame indices go on after the stored ones'. Returns that index offset."""
+        if head.final:
+            raise SourceError(
+                f"{self.node_id}'s stream already ended in the cloud's store ({head.next_seq} "
+                "fragments, the last one final): a camera cannot add to it; start it under another "
+                "edge.id, or with an empty cloud store"
+            )
+        assert head.T_edge_cam_last is not None and head.last_frame_index is not None
+        self.pipeline.start_at(head.T_edge_cam_last, head.next_seq)
+        self.stream_continued = True
+        self.log.warning(
+            "the cloud holds fragments 0..%d of this camera's stream: going on with fragment %d and "
+            "frame %d, the first frame posed where frame %d was (assumed: the camera did not move "
+            "while this edge was down)",
+            head.next_seq - 1,
+            head.next_seq,
+            head.last_frame_index + 1,
+            head.last_frame_index,
+        )
+        return head.last_frame_index + 1
 
     def _finish_stream(self) -> None:
         """The stream's last frame was fused here, so a fragment is open to close the stream."""
@@ -1102,6 +1133,9 @@ class EdgeNode(Node):
         # A peer that only serves measures its uplink too: it may forward frames to the cloud.
         self._probe_links()
         head = self._stored_head()
+        index_offset = 0
+        if head is not None and self.live and not self.source.repeats_on_restart:
+            index_offset, head = self._continue_live(head), None
         self.every(self.settings.telemetry_interval_s, self._telemetry)
         self.every(min(0.5, self.settings.edge.ack_timeout_s / 2), self._resend_due)
         # A live source paces itself (and drops late frames); a recording is paced here.
@@ -1109,6 +1143,8 @@ class EdgeNode(Node):
         for frame in [] if self.settings.edge.serve_only else self.source:
             if self.stop.is_set():
                 break
+            if index_offset:
+                frame.index += index_offset
             if head is not None:  # already in the cloud's store: only the last one is read
                 self.frames_seen += 1
                 self.frames_resumed += 1
@@ -1228,6 +1264,7 @@ class EdgeNode(Node):
             # Dropped by a live source while the edge was busy (a camera does not wait).
             "frames_dropped_source": self.source.frames_dropped if self.live else 0,
             "frames_resumed": self.frames_resumed,
+            "stream_continued": self.stream_continued,
             "frames_integrated": st.frames_integrated,
             "frames_skipped": st.frames_skipped,
             # The edge cache (delta updates): H = hits / accesses over the blocks of closed fragments.

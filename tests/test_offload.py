@@ -637,3 +637,85 @@ def test_reported_frame_time_leaves_out_each_sessions_first_packets(small_scene:
     assert len(workers.steady_frame_ms) == len(workers.steady_packet_ms) == 2 * (n - WARMUP_PACKETS)
     # The packet time holds the frame's own time and its decoding.
     assert all(p >= f for p, f in zip(workers.steady_packet_ms, workers.steady_frame_ms, strict=True))
+
+
+class _HeadSession(FakeSession):
+    """A session whose cloud answers the stream-head query with ``head``."""
+
+    def __init__(self, bus: FakeBus, head: Any) -> None:
+        super().__init__(bus)
+        self.head = head
+
+    def get(self, _key: str, **_kw: Any) -> list:
+        class _Ok:
+            payload = _Payload(encode(self.head))
+
+        class _Reply:
+            ok = _Ok()
+
+        return [_Reply()]
+
+
+def test_a_restarted_camera_edge_goes_on_after_the_stored_fragments(
+    small_scene: Path, tmp_path: Path
+) -> None:
+    """A camera's edge (a live source whose frames start again from 0 when it is opened again)
+    restarts while the cloud holds fragments 0..2 of its stream: it numbers its fragments and
+    frames on after them, its first frame posed where the last stored one was, so that nothing
+    it sends is taken for a re-sent copy (and dropped). A stream that already ended is refused."""
+    from proto import StreamHead
+    from services.edge import SourceError
+
+    T_last = np.eye(4)
+    T_last[:3, 3] = [0.5, -0.2, 1.0]
+    head = StreamHead(edge_id="edge0", next_seq=3, last_frame_index=29, T_edge_cam_last=T_last, final=False)
+    s = Settings()
+    s.edge.dataset = f"replay:{small_scene}@4"
+    s.edge.spill_dir = tmp_path / "spill"
+    s.edge.ack_timeout_s = 0.3
+    s.edge.params.fragment_frames = 5
+    bus = FakeBus()
+    cloud = FakeCloud(bus, Keys(s.site), s.edge.params, None)
+    stored = [make_stored(seq) for seq in range(3)]
+    for f in stored:
+        cloud.store[("edge0", f.seq)] = f
+    edge = EdgeNode(s)
+    edge.source.repeats_on_restart = False  # as a camera: frames from 0 again
+    edge.session = _HeadSession(bus, head)  # type: ignore[assignment]
+    runner = threading.Thread(target=edge.main_loop, daemon=True)
+    runner.start()
+    try:
+        deadline = time.time() + 60
+        while edge.state not in ("done", "error"):
+            assert time.time() < deadline, f"edge stuck in {edge.state}: {edge.stats()}"
+            time.sleep(0.05)
+    finally:
+        edge.stop.set()
+        runner.join(10)
+        cloud.close()
+    st = edge.stats()
+    assert st["stream_continued"] and st["fragments_unacked"] == 0, st
+    new = [f for (e, seq), f in sorted(cloud.store.items()) if seq >= 3]
+    assert new and [f.seq for f in new] == list(range(3, 3 + len(new)))
+    assert all(cloud.store[("edge0", f.seq)] is f for f in stored)  # the stored ones untouched
+    assert new[-1].final
+    indices = np.concatenate([f.frame_indices for f in new])
+    assert indices.min() >= 30 and len(np.unique(indices)) == len(indices)
+    assert np.allclose(new[0].T_edge_frag @ new[0].T_frag_cam[0], T_last)
+
+    ended = head.model_copy(update={"final": True})
+    again = EdgeNode(s)
+    again.source.repeats_on_restart = False
+    again.session = _HeadSession(FakeBus(), ended)  # type: ignore[assignment]
+    try:
+        with pytest.raises(SourceError, match="already ended"):
+            again.main_loop()
+    finally:
+        again.stop.set()
+        again.source.close()
+
+
+def make_stored(seq: int) -> Fragment:
+    from tests.test_proto import make_fragment
+
+    return make_fragment(seq=seq, final=False, frames_total=None)

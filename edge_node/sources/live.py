@@ -72,6 +72,9 @@ class LiveSource(ABC):
 
     frames_delivered: int = 0
     frames_dropped: int = 0
+    #: Whether opening it again starts the same frames again (a replay from its recording's first
+    #: frame, with the recording's indices), rather than new frames numbered from 0 (a camera).
+    repeats_on_restart: bool = False
 
     @property
     @abstractmethod
@@ -328,6 +331,8 @@ class PacedReplaySource(LiveSource):
     frames it jumped over in ``frames_dropped``: a consumer slower than the recording sees every
     k-th frame, as it would from a camera. ``clock``/``sleep`` are injectable for tests.
     """
+
+    repeats_on_restart = True
 
     def __init__(
         self,
