@@ -23,7 +23,7 @@ from typing import Literal
 
 import numpy as np
 import open3d as o3d
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from cloud_node.global_model import GlobalTSDF
 from cloud_node.loop_closure import (
@@ -52,6 +52,8 @@ log = logging.getLogger(__name__)
 
 class CloudParams(BaseModel):
     """Algorithm settings of the cloud (the ``cloud`` config section, minus its I/O)."""
+
+    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
 
     anchor_edge: str | None = Field(None, description="edge whose frame is the world; default: first seen")
     block_count: int = Field(200_000, ge=1000)

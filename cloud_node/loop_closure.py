@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import open3d as o3d
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from cloud_node import kernels
@@ -48,6 +48,8 @@ class LoopClosureError(ValueError):
 
 class LoopParams(BaseModel):
     """Settings of loop-closure verification (``cloud.loop_closure``)."""
+
+    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
 
     ratio: float = Field(0.8, gt=0, le=1, description="Lowe's ratio test on Hamming distances")
     mutual: bool = Field(True, description="keep only mutual best matches")

@@ -22,7 +22,7 @@ from collections.abc import Callable, Collection, Hashable
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 DESCRIPTOR_BYTES = 32
 
@@ -33,6 +33,8 @@ class PlaceRecognitionError(ValueError):
 
 class PlaceParams(BaseModel):
     """Settings of the place index (``cloud.place_recognition``)."""
+
+    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
 
     n_words: int = Field(500, ge=2, le=65536, description="vocabulary size")
     train_min_descriptors: int = Field(4000, ge=2, description="train once this many have arrived")

@@ -41,7 +41,7 @@ from typing import Literal
 import numpy as np
 import open3d as o3d
 import scipy.sparse as sp
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from scipy.sparse.linalg import splu
 
 _reg = o3d.pipelines.registration
@@ -53,6 +53,8 @@ class PoseGraphError(ValueError):
 
 class PoseGraphParams(BaseModel):
     """Settings of the pose-graph optimiser (``cloud.posegraph``)."""
+
+    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
 
     backend: Literal["gnc", "open3d"] = "gnc"
     robust_scale_m: float = Field(

@@ -10,13 +10,15 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 _reg = o3d.pipelines.registration
 
 
 class RegistrationParams(BaseModel):
     """Settings of the cloud's global registration (``cloud.registration``)."""
+
+    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
 
     voxel_m: float = Field(0.05, gt=0, description="downsampling voxel for features")
     fpfh_radius_factor: float = Field(5.0, gt=0)

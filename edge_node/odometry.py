@@ -16,7 +16,7 @@ from typing import Literal
 import cv2
 import numpy as np
 import open3d as o3d
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 _o3c = o3d.core
 _CPU = _o3c.Device("CPU:0")
@@ -29,6 +29,8 @@ _METHODS = {
 
 class TrackingParams(BaseModel):
     """Odometry settings (the ``edge.tracking`` config section)."""
+
+    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
 
     method: Literal["hybrid", "point_to_plane", "intensity"] = "hybrid"
     # Iterations per pyramid level, coarsest level first (Open3D's convention). The finest

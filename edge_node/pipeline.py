@@ -23,7 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from edge_node.blocks import quantise
 from edge_node.cache import BlockCache
@@ -43,6 +43,8 @@ from proto import Fragment
 
 class EdgeParams(BaseModel):
     """Algorithm settings of an edge (the ``edge`` config section, minus its I/O)."""
+
+    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
 
     # Frames per fragment. Longer fragments repeat fewer blocks (consecutive fragments overlap):
     # on 7-Scenes, 150 frames, 2.63 MB at 20, 1.91 MB at 30, 1.68 MB at 40; 20 is kept because

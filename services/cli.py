@@ -388,6 +388,28 @@ def _bench(fn) -> None:
         _fail(str(e))
 
 
+@app.command("config")
+def config_cmd(
+    config: ConfigOpt = None,
+    options: Annotated[
+        bool, typer.Option("--options", help="list every option with its default and meaning instead")
+    ] = False,
+) -> None:
+    """Print the resolved configuration (defaults < --config file < EDGERECON_* environment) as
+    JSON, or with --options every option with its default and meaning."""
+    from services.config import describe_options
+
+    if options:
+        t = Table(title="edgerecon options (EDGERECON_<SECTION>__<NAME> in the environment)")
+        for col in ("option", "default", "meaning"):
+            t.add_column(col, overflow="fold")
+        for name, default, meaning in describe_options():
+            t.add_row(name, json.dumps(default, default=str), meaning)
+        Console(width=160).print(t)
+        return
+    print(json.dumps(_settings(config, {}).model_dump(mode="json"), indent=2))
+
+
 @app.command()
 def report(
     run_dir: Annotated[Path, typer.Argument(help="a run directory (with report.json)")],

@@ -2,7 +2,7 @@
 
 Small sections composed into one ``Settings`` object. Values come, in rising priority, from the
 defaults, a JSON file (``--config``), environment variables with the prefix ``EDGERECON_`` and
-``__`` between nested names (``EDGERECON_EDGE__FUSION__VOXEL_SIZE_M=0.01``), and command-line
+``__`` between nested names (``EDGERECON_EDGE__PARAMS__FUSION__VOXEL_SIZE_M=0.01``), and command-line
 flags. The resolved configuration is written next to every result (``config.json``).
 """
 
@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from cloud_node.fusion import CloudParams
@@ -20,7 +20,13 @@ from edge_node.pipeline import EdgeParams
 from proto.codec import Limits
 
 
-class ZenohSection(BaseModel):
+class _Section(BaseModel):
+    """A section of the configuration: a misspelt option in it is an error, not ignored."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class ZenohSection(_Section):
     """How a process joins Zenoh (the same flags as zenoh-python's examples)."""
 
     mode: Literal["peer", "client", "router"] = "client"
@@ -47,7 +53,7 @@ class ZenohSection(BaseModel):
         return v
 
 
-class EdgeSection(BaseModel):
+class EdgeSection(_Section):
     id: str = Field("edge0", pattern=r"^[A-Za-z0-9_-]{1,64}$")
     dataset: str = "synthetic"
     start: int = Field(0, ge=0)
@@ -118,7 +124,7 @@ class EdgeSection(BaseModel):
         return sorted(v)
 
 
-class RefineSection(BaseModel):
+class RefineSection(_Section):
     """Optional surface refinement of the cloud's mesh (data term + λ·Laplacian, d_min spacing).
 
     The cloud holds no raw depth, so it refines against the surface points of its own fused TSDF;
@@ -132,7 +138,7 @@ class RefineSection(BaseModel):
     method: Literal["cg", "gd"] = "cg"
 
 
-class CloudSection(BaseModel):
+class CloudSection(_Section):
     id: str = Field("cloud", pattern=r"^[A-Za-z0-9_-]{1,64}$")
     store_path: Path = Path("cloud-store/fragments.sqlite")
     output_dir: Path = Path("cloud-out")
@@ -193,7 +199,7 @@ class CloudSection(BaseModel):
     refine: RefineSection = Field(default_factory=RefineSection)
 
 
-class SchedulerSection(BaseModel):
+class SchedulerSection(_Section):
     id: str = Field("scheduler", pattern=r"^[A-Za-z0-9_-]{1,64}$")
     alpha: float = Field(1.0, ge=0)
     beta: float = Field(1.0, ge=0)
@@ -230,7 +236,7 @@ class SchedulerSection(BaseModel):
         return self
 
 
-class SealingSection(BaseModel):
+class SealingSection(_Section):
     """End-to-end sealing (ChaCha20-Poly1305, proto/sealing.py) of fragments and offloaded frames,
     edge to cloud (or peer), on top of TLS: the router and relays see only sealed bytes."""
 
@@ -251,7 +257,7 @@ class SealingSection(BaseModel):
         return self
 
 
-class RunSection(BaseModel):
+class RunSection(_Section):
     edges: int = Field(2, ge=1, le=64)
     tls: bool = Field(False, description="mTLS + access control between the local run's processes")
     seal: bool = Field(False, description="seal fragments and frames end to end with a fresh key")
@@ -267,6 +273,19 @@ class RunSection(BaseModel):
     edge_overrides: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description="per-edge EdgeSection fields, e.g. {'edge1': {'cpu_share': 0.25}}"
     )
+
+    @field_validator("edge_overrides")
+    @classmethod
+    def _overrides_are_edge_fields(cls, v: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+        """Checked here, not only when the run starts that edge: a misspelt field is named at once."""
+        for edge_id, fields in v.items():
+            try:
+                EdgeSection.model_validate(fields)
+            except ValidationError as e:
+                err = e.errors()[0]
+                where = ".".join(str(x) for x in err["loc"])
+                raise ValueError(f"edge {edge_id!r}: {where}: {err['msg']}") from e
+        return v
 
 
 class Settings(BaseSettings):
@@ -314,3 +333,19 @@ def load_settings(config_file: Path | None = None, overrides: dict[str, Any] | N
 
 def write_settings(settings: Settings, path: Path) -> None:
     path.write_text(json.dumps(settings.model_dump(mode="json"), indent=2) + "\n")
+
+
+def describe_options(model: type[BaseModel] = Settings, prefix: str = "") -> list[tuple[str, Any, str]]:
+    """Every option of ``model``, nested sections flattened: ``(dotted name, default, meaning)``,
+    in declaration order (what ``edgerecon config --options`` prints)."""
+    out: list[tuple[str, Any, str]] = []
+    for name, info in model.model_fields.items():
+        sub = info.annotation
+        if isinstance(sub, type) and issubclass(sub, BaseModel):
+            out.extend(describe_options(sub, f"{prefix}{name}."))
+            continue
+        default = info.get_default(call_default_factory=True)
+        if isinstance(default, Path):
+            default = str(default)
+        out.append((f"{prefix}{name}", default, info.description or ""))
+    return out

@@ -121,7 +121,10 @@ class LocalCluster:
         cfg = self.work_dir / "configs" / f"{node_id}.json"
         write_settings(settings, cfg)
         log_path = self.work_dir / "logs" / f"{node_id}.log"
-        env = {k: v for k, v in os.environ.items() if not k.startswith("EDGERECON_")}
+        # The settings reach the node in its config file only; EDGERECON_NUMBA is not a setting.
+        env = {
+            k: v for k, v in os.environ.items() if not k.startswith("EDGERECON_") or k == "EDGERECON_NUMBA"
+        }
         env["PYTHONUNBUFFERED"] = "1"
         env.setdefault("OPENBLAS_NUM_THREADS", "1")
         with open(log_path, "ab") as fh:  # appended: a restarted node keeps its history
@@ -244,12 +247,6 @@ def run_local(
         # with: the cloud verifies every loop candidate (load shedding is for live streams; on
         # 7-Scenes split over 2 edges shedding cost 0.05 of F-score at 5 cm).
         base.cloud.shed_inbox_depth = base.cloud.shed_all_depth = NO_SHEDDING_DEPTH
-    resolved = base.model_copy(deep=True)
-    resolved.run.edges = n_edges
-    resolved.run.port = port
-    resolved.edge.dataset = str(dataset)
-    write_settings(resolved, out_dir / "config.json")
-
     cluster = LocalCluster(base, work)
     keys = Keys(base.site)
     edge_ids = [f"edge{i}" for i in range(n_edges)]
@@ -266,6 +263,12 @@ def run_local(
         certs = work / "certs"
         make_certs(certs, ["router", base.scheduler.id, base.cloud.id, "operator", *edge_ids], days=2)
         base.zenoh.tls_certs_dir = certs.resolve()
+    # What the nodes run with (sealing and TLS included), beside the results.
+    resolved = base.model_copy(deep=True)
+    resolved.run.edges = n_edges
+    resolved.run.port = port
+    resolved.edge.dataset = str(dataset)
+    write_settings(resolved, out_dir / "config.json")
     with ExitStack() as stack:
         stack.callback(cluster.stop_all)
         router_cfg = base.model_copy(deep=True)

@@ -178,6 +178,12 @@ CASES: dict[str, Case] = {
         r"invalid configuration: site: String should match pattern",
         args=lambda d: [*_run(d), "--config", str(d / "config.json")],
     ),
+    "misspelt_nested_option": Case(
+        lambda d: (d / "config.json").write_text('{"cloud": {"mesh_interval": 1}}'),
+        None,
+        r"invalid configuration: cloud\.mesh_interval: Extra inputs are not permitted",
+        args=lambda d: [*_run(d), "--config", str(d / "config.json")],
+    ),
     "missing_config": Case(
         lambda d: None,
         "nope.json",

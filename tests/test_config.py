@@ -1,0 +1,74 @@
+"""The one configuration: every option validated (a misspelt one is an error at any depth),
+listed with its default and meaning, and resolved in the documented order."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from pydantic import BaseModel, ValidationError
+from typer.testing import CliRunner
+
+from services.cli import app
+from services.config import Settings, describe_options, load_settings
+
+
+def _leaves(model: type[BaseModel], prefix: str = "") -> list[str]:
+    out = []
+    for name, info in model.model_fields.items():
+        sub = info.annotation
+        if isinstance(sub, type) and issubclass(sub, BaseModel):
+            out += _leaves(sub, f"{prefix}{name}.")
+        else:
+            out.append(prefix + name)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("data", "where"),
+    [
+        ({"cloud": {"mesh_interval": 1}}, "cloud.mesh_interval"),
+        ({"edge": {"params": {"fusion": {"voxel_size": 0.01}}}}, "edge.params.fusion.voxel_size"),
+        ({"cloud": {"params": {"loop": {"min_inlier": 3}}}}, "cloud.params.loop.min_inlier"),
+        ({"run": {"edge_overrides": {"edge1": {"cpu_shares": 0.5}}}}, "run.edge_overrides"),
+        ({"sheduler": {}}, "sheduler"),
+    ],
+)
+def test_a_misspelt_option_is_an_error_at_any_depth(tmp_path: Path, data: dict, where: str) -> None:
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps(data))
+    with pytest.raises(ValidationError) as e:
+        load_settings(cfg)
+    assert ".".join(str(x) for x in e.value.errors()[0]["loc"]) == where
+
+
+def test_a_misspelt_environment_variable_in_a_section_is_an_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("EDGERECON_EDGE__PARAMS__FUSION__VOXEL_SIZE_M", "0.01")
+    assert load_settings().edge.params.fusion.voxel_size_m == 0.01
+    monkeypatch.setenv("EDGERECON_EDGE__PARAMS__FUSION__VOXEL_SIZE", "0.01")
+    with pytest.raises(ValidationError, match="voxel_size"):
+        load_settings()
+
+
+def test_options_list_every_setting_with_its_default() -> None:
+    opts = {name: (default, meaning) for name, default, meaning in describe_options()}
+    assert list(opts) == _leaves(Settings)
+    assert opts["edge.params.fusion.voxel_size_m"][0] == 0.02
+    assert opts["cloud.store_path"][0] == "cloud-store/fragments.sqlite"
+    assert "re-send" in opts["edge.ack_backoff_max_s"][1] or opts["edge.ack_backoff_max_s"][1]
+
+
+def test_config_command_prints_the_resolved_configuration(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"cloud": {"mesh_interval_s": 3.0}, "edge": {"ack_timeout_s": 1.0}}))
+    monkeypatch.setenv("EDGERECON_EDGE__ACK_TIMEOUT_S", "0.5")  # the environment over the file
+    res = CliRunner().invoke(app, ["config", "--config", str(cfg)])
+    assert res.exit_code == 0, res.output
+    got = json.loads(res.stdout)
+    assert got["cloud"]["mesh_interval_s"] == 3.0 and got["edge"]["ack_timeout_s"] == 0.5
+    assert Settings(**got) == load_settings(cfg)
+    res = CliRunner().invoke(app, ["config", "--options"])
+    assert res.exit_code == 0 and "edge.params.fusion.voxel_size_m" in res.stdout
