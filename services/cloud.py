@@ -332,6 +332,20 @@ class CloudNode(Node):
             self.fragments_backlogged += 1
             self.backlog_peak = max(self.backlog_peak, len(self._backlog))
 
+    def _fuse_all_received(self) -> None:
+        """Main thread, at finalize: fuse every fragment received, the inbox's and the backlog's
+        behind it (a backlogged one the store cannot give back is logged by ``_refill`` and
+        dropped, so this ends once nothing more arrives)."""
+        while True:
+            self._refill()
+            try:
+                item = self.inbox.get_nowait()
+            except queue.Empty:
+                if self.backlog():
+                    continue
+                return
+            self._fuse(*item)
+
     def _refill(self) -> None:
         """Main thread: move backlogged fragments from the store into the inbox while it has room."""
         while True:
@@ -847,9 +861,7 @@ class CloudNode(Node):
                 self._fusion_stats = self.fusion.stats() | {"all_complete": self.fusion.all_complete()}
                 self._stats_t = time.time()
             if fin:
-                while self.backlog():
-                    self._refill()
-                    self._fuse(*self.inbox.get())
+                self._fuse_all_received()
                 # A fragment still waiting for one it references: fused with what it carries.
                 if self.fusion.resolve_held(force=True):
                     self._dirty = True

@@ -47,6 +47,25 @@ def test_a_full_inbox_spills_to_the_store_and_drains_in_order(tmp_path: Path) ->
     node.store.close()
 
 
+def test_finalize_fuses_the_inbox_and_the_backlog_and_ends(tmp_path: Path) -> None:
+    """At finalize every fragment received is fused: those in memory, those waiting in the
+    store behind them, in order; one the store cannot give back is skipped, not waited for
+    (the finalize used to block on an empty inbox then)."""
+    node = _node(tmp_path)
+    fused: list[int] = []
+    node._fuse = lambda frag, t_recv: fused.append(frag.seq)  # type: ignore[method-assign]
+    n = node.inbox.maxsize + 3
+    for seq in range(n):
+        frag = make_fragment(seq=seq, final=False, frames_total=None)
+        if seq != n - 1:  # the last backlogged entry: its payload is not in the store
+            node.store.put(frag.edge_id, seq, encode(frag))
+        node._enqueue(frag, float(seq))
+    assert node.backlog() == n and len(node._backlog) == 3
+    node._fuse_all_received()
+    assert fused == list(range(n - 1)) and node.backlog() == 0 and node.inbox.empty()
+    node.store.close()
+
+
 def test_a_replayed_stream_end_on_a_stored_seq_completes_the_stream(tmp_path: Path) -> None:
     """A restarted edge re-sends its stream under the same seqs; when its last fragment, final,
     lands on a seq the cloud stored before without the end, the cloud acks it as a duplicate
