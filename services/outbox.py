@@ -36,6 +36,9 @@ class Outbox:
         self.peak_memory_bytes = 0
 
     def add(self, seq: int, key: str, payload: bytes, now: float) -> None:
+        """Keep ``payload`` until :meth:`ack`; a seq already kept is replaced (its memory and
+        spill file released first)."""
+        self.ack(seq)
         with self._lock:
             self._items[seq] = _Item(seq, key, len(payload), now, now, payload=payload)
             self.memory_bytes += len(payload)

@@ -50,3 +50,14 @@ def test_resend_wait_doubles_per_attempt_up_to_the_cap(tmp_path: Path) -> None:
         box.mark_sent(1, now=sent)
     # Without a cap the wait stays at the timeout (the old behaviour).
     assert box.due(now=sent + 2.0, timeout_s=2.0) == [(1, "k/1")]
+
+
+def test_a_seq_added_again_replaces_the_first_copy(tmp_path: Path) -> None:
+    box = Outbox(memory_limit_bytes=1500, spill_dir=tmp_path)
+    box.add(3, "k/3", b"a" * 1000, now=0.0)
+    box.add(3, "k/3", b"b" * 1000, now=1.0)  # counted once, not twice: nothing spilled
+    assert box.memory_bytes == 1000 and box.spilled() == 0 and box.payload(3) == b"b" * 1000
+    box.add(4, "k/4", b"c" * 1000, now=2.0)  # past the bound: 3 goes to disk
+    box.add(3, "k/3", b"d" * 10, now=3.0)  # its spill file released, the new copy in memory
+    assert box.spilled() == 0 and not list(tmp_path.iterdir()) and box.memory_bytes == 1010
+    assert len(box) == 2 and box.payload(3) == b"d" * 10
