@@ -56,8 +56,12 @@ class CloudParams(BaseModel):
     model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
 
     anchor_edge: str | None = Field(None, description="edge whose frame is the world; default: first seen")
-    block_count: int = Field(200_000, ge=1000)
-    mesh_weight_threshold: float = Field(1.0, ge=0)
+    block_count: int = Field(
+        200_000, ge=1000, description="most voxel blocks the world model (or an unjoined edge's map) may hold"
+    )
+    mesh_weight_threshold: float = Field(
+        1.0, ge=0, description="lowest voxel weight counted as surface in the cloud's mesh and point clouds"
+    )
     registration: RegistrationParams = Field(default_factory=RegistrationParams)
     loop_closure: bool = Field(True, description="search, verify and optimise loop closures")
     # 5 rather than 2: on 7-Scenes redkitchen split over two edges, verifying five candidates per
@@ -97,7 +101,7 @@ class CloudParams(BaseModel):
         "fragments' edge-cache references (the edge references its last cache_window_fragments = 8)",
     )
     refuse_translation_m: float = Field(0.01, gt=0, description="re-fuse a fragment that moved more")
-    refuse_rotation_deg: float = Field(0.5, gt=0)
+    refuse_rotation_deg: float = Field(0.5, gt=0, description="re-fuse a fragment that turned more (degrees)")
     loop: LoopParams = Field(default_factory=LoopParams)
     place: PlaceParams = Field(default_factory=PlaceParams)
     posegraph: PoseGraphParams = Field(default_factory=lambda: PoseGraphParams(min_bridge_loops=1))

@@ -53,27 +53,43 @@ class LoopParams(BaseModel):
 
     ratio: float = Field(0.8, gt=0, le=1, description="Lowe's ratio test on Hamming distances")
     mutual: bool = Field(True, description="keep only mutual best matches")
-    max_hamming: int = Field(80, ge=1, le=256)
-    ransac_hypotheses: int = Field(2000, ge=10)
-    ransac_refits: int = Field(2, ge=0)
+    max_hamming: int = Field(
+        80, ge=1, le=256, description="largest Hamming distance (bits) of a descriptor match"
+    )
+    ransac_hypotheses: int = Field(
+        2000, ge=10, description="rigid-motion hypotheses RANSAC draws from the descriptor matches"
+    )
+    ransac_refits: int = Field(
+        2, ge=0, description="times the best RANSAC hypothesis is refit on its inliers"
+    )
     inlier_distance_m: float = Field(0.05, gt=0, description="RANSAC inlier threshold")
-    min_inliers: int = Field(12, ge=3)
+    min_inliers: int = Field(
+        12, ge=3, description="fewest RANSAC inliers to accept (also fewest keypoints and descriptor matches)"
+    )
     min_inlier_ratio: float = Field(0.1, ge=0, le=1, description="of the descriptor matches")
     icp_coarse_voxel_m: float = Field(0.04, gt=0, description="surface downsampling, coarse ICP")
     icp_voxel_m: float = Field(0.02, gt=0, description="surface downsampling, fine ICP")
     icp_distance_m: float = Field(0.06, gt=0, description="coarse ICP correspondence distance")
-    icp_fine_distance_m: float = Field(0.02, gt=0)
+    icp_fine_distance_m: float = Field(
+        0.02, gt=0, description="fine ICP correspondence distance in metres (also for the information matrix)"
+    )
     icp_iterations: int = Field(20, ge=1, description="per level")
     min_precheck_overlap: float = Field(
         0.25, ge=0, le=1, description="b's coarse points near a under the feature estimate, before ICP"
     )
     min_fitness: float = Field(0.3, ge=0, le=1, description="ICP inlier fraction of fragment b")
-    max_rmse_m: float = Field(0.015, gt=0)
+    max_rmse_m: float = Field(
+        0.015, gt=0, description="largest fine ICP inlier RMSE in metres to accept a loop"
+    )
     max_icp_shift_m: float = Field(0.15, gt=0, description="ICP may move the feature estimate this far")
-    max_icp_shift_deg: float = Field(8.0, gt=0)
+    max_icp_shift_deg: float = Field(
+        8.0, gt=0, description="ICP may turn the feature estimate this many degrees"
+    )
     min_eigen_ratio: float = Field(0.02, gt=0, lt=1, description="degeneracy: λ_min/λ_max floor")
-    min_surface_points: int = Field(200, ge=10)
-    seed: int = 0
+    min_surface_points: int = Field(
+        200, ge=10, description="fewest downsampled surface points each fragment needs for ICP"
+    )
+    seed: int = Field(0, description="random seed of the feature RANSAC, for repeatable results")
 
 
 @dataclass

@@ -39,9 +39,11 @@ class PlaceParams(BaseModel):
     n_words: int = Field(500, ge=2, le=65536, description="vocabulary size")
     train_min_descriptors: int = Field(4000, ge=2, description="train once this many have arrived")
     train_max_descriptors: int = Field(20000, ge=2, description="subsample for training beyond this")
-    kmajority_iterations: int = Field(8, ge=1)
+    kmajority_iterations: int = Field(
+        8, ge=1, description="most k-majority clustering rounds when learning the vocabulary"
+    )
     min_words_per_fragment: int = Field(10, ge=1, description="fragments with fewer are not indexed")
-    seed: int = 0
+    seed: int = Field(0, description="random seed of vocabulary training and its subsampling")
 
 
 def _check_descriptors(descriptors: np.ndarray, what: str) -> np.ndarray:

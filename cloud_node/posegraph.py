@@ -56,12 +56,16 @@ class PoseGraphParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
 
-    backend: Literal["gnc", "open3d"] = "gnc"
+    backend: Literal["gnc", "open3d"] = Field(
+        "gnc",
+        description="solver: gnc (robust Levenberg–Marquardt, graduated non-convexity) or open3d "
+        "(Open3D's global_optimization)",
+    )
     robust_scale_m: float = Field(
         0.05, gt=0, description="loops implying a larger mean surface displacement are outliers"
     )
     gnc_factor: float = Field(1.4, gt=1.0, description="how fast the GNC kernel sharpens per step")
-    gnc_max_steps: int = Field(40, ge=1)
+    gnc_max_steps: int = Field(40, ge=1, description="most GNC steps (kernel sharpenings) per optimisation")
     inner_iterations: int = Field(1, ge=1, description="LM iterations per GNC step")
     warmup_iterations: int = Field(5, ge=1, description="plain LM iterations before GNC starts")
     gnc_outlier_weight: float = Field(
@@ -71,10 +75,23 @@ class PoseGraphParams(BaseModel):
     relative_tolerance: float = Field(1e-7, gt=0, description="stop when the cost falls by less")
     min_bridge_loops: int = Field(2, ge=1, description="agreeing loops needed to join two chains")
     bridge_agree_m: float = Field(0.3, gt=0, description="bridge proposals this close agree")
-    bridge_agree_deg: float = Field(10.0, gt=0)
-    open3d_max_correspondence_distance_m: float = Field(0.05, gt=0)
-    open3d_edge_prune_threshold: float = Field(0.25, gt=0, lt=1)
-    open3d_preference_loop_closure: float = Field(1.0, gt=0)
+    bridge_agree_deg: float = Field(10.0, gt=0, description="bridge proposals within this many degrees agree")
+    open3d_max_correspondence_distance_m: float = Field(
+        0.05,
+        gt=0,
+        description="open3d backend: correspondence distance in metres for its line-process weights",
+    )
+    open3d_edge_prune_threshold: float = Field(
+        0.25,
+        gt=0,
+        lt=1,
+        description="open3d backend: loops whose line-process weight falls below this are pruned",
+    )
+    open3d_preference_loop_closure: float = Field(
+        1.0,
+        gt=0,
+        description="open3d backend: trust in loop closures against odometry (higher: loops count more)",
+    )
 
 
 @dataclass

@@ -21,15 +21,23 @@ class RegistrationParams(BaseModel):
     model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
 
     voxel_m: float = Field(0.05, gt=0, description="downsampling voxel for features")
-    fpfh_radius_factor: float = Field(5.0, gt=0)
-    ransac_iterations: int = Field(200_000, ge=1000)
-    ransac_confidence: float = Field(0.999, gt=0, lt=1)
-    icp_distance_m: float = Field(0.04, gt=0)
-    icp_fine_distance_m: float = Field(0.02, gt=0)
-    min_points: int = Field(500, ge=10)
+    fpfh_radius_factor: float = Field(5.0, gt=0, description="FPFH feature radius as a multiple of voxel_m")
+    ransac_iterations: int = Field(200_000, ge=1000, description="most RANSAC iterations of feature matching")
+    ransac_confidence: float = Field(
+        0.999, gt=0, lt=1, description="RANSAC's desired probability of success (it stops early once reached)"
+    )
+    icp_distance_m: float = Field(0.04, gt=0, description="coarse ICP correspondence distance in metres")
+    icp_fine_distance_m: float = Field(
+        0.02, gt=0, description="fine ICP correspondence distance in metres (also for the information matrix)"
+    )
+    min_points: int = Field(
+        500, ge=10, description="fewest downsampled points each map needs before registration is tried"
+    )
     min_fitness: float = Field(0.5, ge=0, le=1, description="ICP inlier fraction of the source")
-    max_rmse_m: float = Field(0.02, gt=0)
-    seed: int = 0
+    max_rmse_m: float = Field(
+        0.02, gt=0, description="largest ICP inlier RMSE in metres to accept the alignment"
+    )
+    seed: int = Field(0, description="random seed of RANSAC, for repeatable results")
 
 
 @dataclass

@@ -44,12 +44,18 @@ class FusionParams(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    voxel_size_m: float = Field(0.02, gt=0.0, le=1.0)
-    block_resolution: int = 16
-    sdf_trunc_m: float = Field(0.08, gt=0.0)
-    depth_max_m: float = Field(4.0, gt=0.0)
-    block_count: int = Field(40000, ge=1)
-    weight_max: int = Field(255, ge=1, le=255)
+    voxel_size_m: float = Field(0.02, gt=0.0, le=1.0, description="TSDF voxel size in metres")
+    block_resolution: int = Field(16, description="voxels along each side of a voxel block (8 or 16)")
+    sdf_trunc_m: float = Field(
+        0.08, gt=0.0, description="TSDF truncation distance in metres (at least one voxel)"
+    )
+    depth_max_m: float = Field(4.0, gt=0.0, description="depth beyond this many metres is not fused")
+    block_count: int = Field(
+        40000, ge=1, description="most voxel blocks a fragment may hold; a frame needing more closes it early"
+    )
+    weight_max: int = Field(
+        255, ge=1, le=255, description="cap on a voxel's weight, which grows by one per fused frame"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> FusionParams:

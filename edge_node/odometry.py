@@ -32,32 +32,77 @@ class TrackingParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
 
-    method: Literal["hybrid", "point_to_plane", "intensity"] = "hybrid"
+    method: Literal["hybrid", "point_to_plane", "intensity"] = Field(
+        "hybrid", description="Open3D RGB-D odometry method: hybrid, point_to_plane or intensity"
+    )
     # Iterations per pyramid level, coarsest level first (Open3D's convention). The finest
     # level costs most (~2.5 ms an iteration at 320x240 here, against ~0.3 at 80x60) but it is
     # what the ATE needs: on 7-Scenes, 300 frames, [10, 5, 1] 3.5 cm, [10, 5, 2] 2.8 cm,
     # [10, 5, 3] 2.3-2.6 cm (runs differ: Open3D's threaded sums), [10, 5, 4] 2.25 cm; a
     # fourth, coarser level is worse (5.4 cm). [10, 5, 4] keeps the ATE below Open3D's
     # dense SLAM loop (2.46 cm) with a margin, for ~3 ms a frame.
-    iterations_per_level: list[int] = Field(default_factory=lambda: [10, 5, 4], min_length=1)
-    depth_max_m: float = Field(4.0, gt=0)
-    depth_diff_m: float = Field(0.07, gt=0)
-    min_fitness: float = Field(0.25, ge=0, le=1)
-    max_translation_m: float = Field(0.30, gt=0)
-    max_rotation_deg: float = Field(30.0, gt=0)
-    keyframe_translation_m: float = Field(0.10, gt=0)
-    keyframe_rotation_deg: float = Field(10.0, gt=0)
+    iterations_per_level: list[int] = Field(
+        default_factory=lambda: [10, 5, 4],
+        min_length=1,
+        description="odometry iterations per image pyramid level, coarsest level first",
+    )
+    depth_max_m: float = Field(
+        4.0, gt=0, description="depth beyond this many metres is ignored by odometry and keyframe features"
+    )
+    depth_diff_m: float = Field(
+        0.07,
+        gt=0,
+        description="odometry pairs whose depths differ by more than this many metres are outliers",
+    )
+    min_fitness: float = Field(
+        0.25,
+        ge=0,
+        le=1,
+        description="lowest odometry inlier fraction (fitness) for a frame's pose to be trusted",
+    )
+    max_translation_m: float = Field(
+        0.30,
+        gt=0,
+        description="largest plausible camera move, in metres, from the reference frame "
+        "(more: tracking failed)",
+    )
+    max_rotation_deg: float = Field(
+        30.0,
+        gt=0,
+        description="largest plausible camera turn, in degrees, from the reference frame "
+        "(more: tracking failed)",
+    )
+    keyframe_translation_m: float = Field(
+        0.10, gt=0, description="a frame this many metres from the last keyframe becomes a keyframe"
+    )
+    keyframe_rotation_deg: float = Field(
+        10.0, gt=0, description="a frame turned this many degrees from the last keyframe becomes a keyframe"
+    )
     # Re-seed from ORB matches when the fitness falls below this fraction of the recent one.
-    reseed_fitness_ratio: float = Field(0.85, gt=0, le=1)
-    orb_features: int = Field(1000, ge=50)
+    reseed_fitness_ratio: float = Field(
+        0.85,
+        gt=0,
+        le=1,
+        description="re-seed odometry from ORB matches when its fitness falls below "
+        "this fraction of the recent fitness",
+    )
+    orb_features: int = Field(
+        1000, ge=50, description="ORB keypoints per frame for re-seeding and relocalising the tracker"
+    )
     # Coarse to fine by resolution too: frames wider than this are halved (repeatedly) before
     # tracking, so a 640x480 camera is tracked at 320x240 (4x fewer pixels, ~4x less time here;
     # ATE on 7-Scenes 2.4 vs 2.2 cm over 300 frames). 0 tracks at the input resolution.
-    track_width_px: int = Field(320, ge=0)
+    track_width_px: int = Field(
+        320, ge=0, description="track at this width in pixels (input halved while wider; 0: input resolution)"
+    )
     # What a frame is aligned to: the previous frame, or the last keyframe (falling back to the
     # previous frame). Measured on 7-Scenes at 320x240, 300 frames: previous 2.4 cm ATE,
     # keyframe 4.2 cm (the keyframe is up to 10 cm / 10 degrees away), so previous by default.
-    reference: Literal["keyframe", "previous"] = "previous"
+    reference: Literal["keyframe", "previous"] = Field(
+        "previous",
+        description="what a frame is aligned to: the previous frame, "
+        "or the last keyframe (falling back to the previous)",
+    )
 
 
 @dataclass

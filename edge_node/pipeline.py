@@ -49,13 +49,30 @@ class EdgeParams(BaseModel):
     # Frames per fragment. Longer fragments repeat fewer blocks (consecutive fragments overlap):
     # on 7-Scenes, 150 frames, 2.63 MB at 20, 1.91 MB at 30, 1.68 MB at 40; 20 is kept because
     # the cloud's registration and tests are tuned to it.
-    fragment_frames: int = Field(20, ge=1, le=10_000)
+    fragment_frames: int = Field(
+        20,
+        ge=1,
+        le=10_000,
+        description="most frames per fragment (longer ones repeat fewer blocks; "
+        "the cloud's registration is tuned to 20)",
+    )
     # A fragment also closes once the camera is this far from its anchor (a fast camera would
     # otherwise pile a large area, and drift, into one submap). Loose by default: neither the
     # demo room (1.5 degrees a frame) nor 7-Scenes reaches it within 20 frames.
-    fragment_max_translation_m: float = Field(1.0, gt=0)
-    fragment_max_rotation_deg: float = Field(90.0, gt=0)
-    orb_features: int = Field(500, ge=0, le=10_000)
+    fragment_max_translation_m: float = Field(
+        1.0, gt=0, description="also close a fragment once the camera is this many metres from its anchor"
+    )
+    fragment_max_rotation_deg: float = Field(
+        90.0,
+        gt=0,
+        description="also close a fragment once the camera turned this many degrees from its anchor",
+    )
+    orb_features: int = Field(
+        500,
+        ge=0,
+        le=10_000,
+        description="ORB keypoints per keyframe sent for the cloud's place recognition and loops (0: none)",
+    )
     tracking: TrackingParams = Field(default_factory=TrackingParams)
     fusion: FusionParams = Field(default_factory=FusionParams)
     # Colour is only needed where the mesh samples it: voxels within this fraction of the
@@ -63,30 +80,64 @@ class EdgeParams(BaseModel):
     # cubes interpolates colour along edges that cross zero, whose ends lie within one voxel
     # (0.25 of the 8 cm truncation at 2 cm voxels) of the surface: 0.375 keeps 1.5 voxels, and
     # saves ~10 % of a 7-Scenes fragment against 0.5. Geometry (F-score) does not depend on it.
-    color_band: float = Field(0.375, gt=0, le=1)
+    color_band: float = Field(
+        0.375,
+        gt=0,
+        le=1,
+        description="send colour only within this fraction of the truncation distance of the surface",
+    )
     # TSDF on the wire in steps of this many int8 units (still int8): the error is at most
     # step/2 of 1/127 of sdf_trunc_m (step 6 at 8 cm: 1.9 mm, 0.094 voxel, well under Kinect
     # noise of ~1 cm at 2 m). 7-Scenes, 300 frames: 4.63 MB at step 4, 4.54 MB at 6 (the
     # fragments fall to 0.985 % of raw RGB-D); the cloud mesh's F-score does not move.
     # 1 keeps every level.
-    tsdf_step: int = Field(6, ge=1, le=16)
+    tsdf_step: int = Field(
+        6,
+        ge=1,
+        le=16,
+        description="send the TSDF in steps of this many int8 units (smaller fragments; 1 keeps every level)",
+    )
     # Integrate at this width (input halved while wider; 0 = input resolution).
-    integrate_width_px: int = Field(320, ge=0)
+    integrate_width_px: int = Field(
+        320,
+        ge=0,
+        description="fuse frames at this width in pixels (input halved while wider; 0: input resolution)",
+    )
     # Keyframe selection for fusion: integrate a frame when it moved this far from the last
     # integrated one, or when less than ``integrate_overlap`` of its depth falls inside that
     # frame's view, or when ``integrate_max_gap_frames`` frames in a row were skipped.
-    integrate_translation_m: float = Field(0.03, ge=0)
-    integrate_rotation_deg: float = Field(3.0, ge=0)
-    integrate_overlap: float = Field(0.9, ge=0, le=1)
-    integrate_max_gap_frames: int = Field(2, ge=0)
+    integrate_translation_m: float = Field(
+        0.03, ge=0, description="fuse a frame that moved this many metres from the last fused frame"
+    )
+    integrate_rotation_deg: float = Field(
+        3.0, ge=0, description="fuse a frame that turned this many degrees from the last fused frame"
+    )
+    integrate_overlap: float = Field(
+        0.9,
+        ge=0,
+        le=1,
+        description="fuse a frame when less than this fraction of its depth "
+        "falls in the last fused frame's view",
+    )
+    integrate_max_gap_frames: int = Field(
+        2, ge=0, description="fuse a frame anyway once this many frames in a row were skipped"
+    )
     # Edge cache (edge_node/cache.py): blocks whose content one of the last N fragments carried
     # are hits (0: no cache). With ``cache_send_references`` they travel as references instead
     # of voxels (delta updates), which CloudFusion.add_fragment rebuilds from the fragments it
     # holds (on by default; off, hits are counted and every block is still sent). On real data
     # hits are rare (2 in 2518 blocks on 7-Scenes); a camera that stands still sends almost
     # nothing.
-    cache_window_fragments: int = Field(8, ge=0, le=10_000)
-    cache_send_references: bool = True
+    cache_window_fragments: int = Field(
+        8,
+        ge=0,
+        le=10_000,
+        description="edge cache: blocks whose content one of the last N fragments carried "
+        "are hits (0: no cache)",
+    )
+    cache_send_references: bool = Field(
+        True, description="send cache hits as references instead of voxels (off: hits are only counted)"
+    )
 
 
 @dataclass

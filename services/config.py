@@ -29,12 +29,23 @@ class _Section(BaseModel):
 class ZenohSection(_Section):
     """How a process joins Zenoh (the same flags as zenoh-python's examples)."""
 
-    mode: Literal["peer", "client", "router"] = "client"
-    connect: list[str] = Field(default_factory=list)
-    listen: list[str] = Field(default_factory=list)
-    config_file: Path | None = None
+    mode: Literal["peer", "client", "router"] = Field(
+        "client",
+        description="how this process joins Zenoh: as a client of a router, as a peer, or as the router",
+    )
+    connect: list[str] = Field(
+        default_factory=list, description="Zenoh endpoints to connect to (tcp/<host>:<port>)"
+    )
+    listen: list[str] = Field(
+        default_factory=list, description="Zenoh endpoints to listen on (tcp/<host>:<port>)"
+    )
+    config_file: Path | None = Field(
+        None, description="Zenoh config file to start from; the settings of this section are applied on top"
+    )
     cfg: list[str] = Field(default_factory=list, description="extra KEY:JSON5 settings")
-    multicast_scouting: bool = False
+    multicast_scouting: bool = Field(
+        False, description="let Zenoh discover other nodes by multicast scouting"
+    )
     tls_certs_dir: Path | None = Field(
         None,
         description="mutual TLS: folder with ca.pem and <node id>.pem/.key (python -m services.certs); "
@@ -54,24 +65,47 @@ class ZenohSection(_Section):
 
 
 class EdgeSection(_Section):
-    id: str = Field("edge0", pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    dataset: str = "synthetic"
-    start: int = Field(0, ge=0)
-    stop: int | None = Field(None, ge=1)
-    stride: int = Field(1, ge=1)
+    id: str = Field(
+        "edge0",
+        pattern=r"^[A-Za-z0-9_-]{1,64}$",
+        description="this edge's node id (names its fragment stream and keys, its TLS certificate, its logs)",
+    )
+    dataset: str = Field(
+        "synthetic",
+        description="frame source: a TUM-layout folder, synthetic[:preset], or live "
+        "(camera, realsense, k4a, replay:PATH[@RATE])",
+    )
+    start: int = Field(0, ge=0, description="index of the first source frame the edge reads")
+    stop: int | None = Field(
+        None, ge=1, description="source frame index to stop before (exclusive); None reads to the end"
+    )
+    stride: int = Field(1, ge=1, description="read every stride-th frame from start (1: every frame)")
     realtime: bool = Field(False, description="pace frames at the source's frame rate")
     serve_only: bool = Field(False, description="read no frames: only fuse frames peers offload here")
-    profile: str = "bench-host"
-    ack_timeout_s: float = Field(2.0, gt=0)
+    profile: str = Field(
+        "bench-host",
+        description="device profile (a shipped name or a TOML path) for the energy model and the scheduler",
+    )
+    ack_timeout_s: float = Field(
+        2.0, gt=0, description="seconds to wait for the cloud's ack of a fragment before re-sending it"
+    )
     ack_backoff_max_s: float = Field(
         8.0, gt=0, description="re-send waits double per attempt (from ack_timeout_s) up to this"
     )
     outbox_memory_bytes: int = Field(64 * 1024 * 1024, ge=0, description="unacked bytes kept in memory")
     spill_dir: Path = Field(Path("edge-spill"), description="where unacked fragments spill past that")
     follow_scheduler: bool = Field(True, description="offload when the scheduler says so")
-    offload_done_timeout_s: float = Field(60.0, gt=0)
+    offload_done_timeout_s: float = Field(
+        60.0,
+        gt=0,
+        description="seconds an offload target has to close a session before the edge falls back to local",
+    )
     decision_timeout_s: float = Field(6.0, gt=0, description="no decision this long: fall back to local")
-    drain_timeout_s: float = Field(120.0, gt=0)
+    drain_timeout_s: float = Field(
+        120.0,
+        gt=0,
+        description="seconds the edge waits at the end of its stream for every fragment to be acknowledged",
+    )
     resume_from_cloud: bool = Field(
         True,
         description="ask the cloud at start how far this edge's stream is stored (a restarted edge): "
@@ -131,25 +165,58 @@ class RefineSection(_Section):
     the case-study bench (`edgerecon bench casestudy`) refines against the observed depth points.
     """
 
-    enabled: bool = False
-    lam: float = Field(3.0, ge=0)
-    d_min_m: float = Field(0.004, ge=0)
-    iterations: int = Field(4, ge=0)
-    method: Literal["cg", "gd"] = "cg"
+    enabled: bool = Field(
+        False, description="refine the cloud's mesh against its TSDF's surface points before writing it"
+    )
+    lam: float = Field(
+        3.0,
+        ge=0,
+        description="weight λ of the Laplacian smoothness term against the data term (0: data alone)",
+    )
+    d_min_m: float = Field(
+        0.004, ge=0, description="minimum spacing of mesh vertices in metres: closer vertices are merged"
+    )
+    iterations: int = Field(
+        4, ge=0, description="refinement iterations per mesh (re-associate the points, then solve)"
+    )
+    method: Literal["cg", "gd"] = Field(
+        "cg", description="solver: cg (conjugate gradients) or gd (gradient descent)"
+    )
 
 
 class CloudSection(_Section):
-    id: str = Field("cloud", pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    store_path: Path = Path("cloud-store/fragments.sqlite")
-    output_dir: Path = Path("cloud-out")
-    mesh_interval_s: float = Field(2.0, ge=0)
+    id: str = Field(
+        "cloud",
+        pattern=r"^[A-Za-z0-9_-]{1,64}$",
+        description="the cloud's node id (its keys, TLS certificate and logs; "
+        "edges look for the cloud by it)",
+    )
+    store_path: Path = Field(
+        Path("cloud-store/fragments.sqlite"),
+        description="SQLite file of the cloud's durable fragment store (reloaded at start)",
+    )
+    output_dir: Path = Field(
+        Path("cloud-out"),
+        description="folder the cloud writes mesh.ply, trajectory.txt and cloud_stats.json to",
+    )
+    mesh_interval_s: float = Field(
+        2.0,
+        ge=0,
+        description="minimum seconds between mesh rebuilds "
+        "(also paces pose-graph optimisation and join planning)",
+    )
     shed_inbox_depth: int = Field(
         4,
         ge=0,
         description="load shedding: while more fragments than this wait, verify only "
         "shed_loop_candidates loop candidates per fragment (counted in loop_closures.shed)",
     )
-    shed_loop_candidates: int = Field(1, ge=0, le=20)
+    shed_loop_candidates: int = Field(
+        1,
+        ge=0,
+        le=20,
+        description="loop candidates verified per fragment while shedding load (see shed_inbox_depth)",
+    )
     shed_all_depth: int = Field(
         16,
         ge=0,
@@ -200,13 +267,32 @@ class CloudSection(_Section):
 
 
 class SchedulerSection(_Section):
-    id: str = Field("scheduler", pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    alpha: float = Field(1.0, ge=0)
-    beta: float = Field(1.0, ge=0)
-    hysteresis: float = Field(0.15, ge=0)
-    min_dwell_s: float = Field(2.0, ge=0)
-    stale_after_s: float = Field(5.0, gt=0)
-    decide_interval_s: float = Field(0.5, gt=0)
+    id: str = Field(
+        "scheduler",
+        pattern=r"^[A-Za-z0-9_-]{1,64}$",
+        description="the scheduler's node id (its keys, TLS certificate and logs)",
+    )
+    alpha: float = Field(
+        1.0, ge=0, description="weight α (per second) of latency in the placement cost α·L + β·E"
+    )
+    beta: float = Field(
+        1.0, ge=0, description="weight β (per joule) of energy in the placement cost α·L + β·E"
+    )
+    hysteresis: float = Field(
+        0.15,
+        ge=0,
+        lt=1,
+        description="relative margin by which another placement must beat an edge's current one",
+    )
+    min_dwell_s: float = Field(
+        2.0,
+        ge=0,
+        description="seconds an edge holds a placement before it may switch (doubles on a switch back)",
+    )
+    stale_after_s: float = Field(5.0, gt=0, description="telemetry older than this many seconds is dropped")
+    decide_interval_s: float = Field(
+        0.5, gt=0, description="seconds between decisions (sooner when a node is lost or a new edge reports)"
+    )
     peers: bool = Field(True, description="offer every edge as a peer target (placement peer:<id>)")
     relays: bool = Field(
         True,
@@ -240,7 +326,10 @@ class SealingSection(_Section):
     """End-to-end sealing (ChaCha20-Poly1305, proto/sealing.py) of fragments and offloaded frames,
     edge to cloud (or peer), on top of TLS: the router and relays see only sealed bytes."""
 
-    enabled: bool = False
+    enabled: bool = Field(
+        False,
+        description="seal fragments and offloaded frames end to end (needs key_file, the same on every node)",
+    )
     key_file: Path | None = Field(None, description="32-byte key: raw, 64 hex digits or base64")
 
     @field_validator("key_file")
@@ -258,13 +347,22 @@ class SealingSection(_Section):
 
 
 class RunSection(_Section):
-    edges: int = Field(2, ge=1, le=64)
+    edges: int = Field(
+        2,
+        ge=1,
+        le=64,
+        description="edge processes a local run starts, each taking part of the sequence (--edges overrides)",
+    )
     tls: bool = Field(False, description="mTLS + access control between the local run's processes")
     seal: bool = Field(False, description="seal fragments and frames end to end with a fresh key")
     port: int = Field(0, ge=0, le=65535, description="router TCP port; 0 picks a free one")
-    startup_timeout_s: float = Field(60.0, gt=0)
-    timeout_s: float = Field(1800.0, gt=0)
-    quiet: bool = False
+    startup_timeout_s: float = Field(
+        60.0,
+        gt=0,
+        description="seconds a local run waits for the router, then the cloud and scheduler, to come up",
+    )
+    timeout_s: float = Field(1800.0, gt=0, description="seconds a local run may take before it fails")
+    quiet: bool = Field(False, description="a local run shows no progress bars or console messages")
     edge_frames: list[int] | None = Field(
         None,
         description="frames per edge (one entry per edge, 0 = an idle edge that only serves peers); "
@@ -291,10 +389,21 @@ class RunSection(_Section):
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="EDGERECON_", env_nested_delimiter="__", extra="forbid")
 
-    site: str = Field("local", pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
-    telemetry_interval_s: float = Field(1.0, gt=0)
-    max_payload_bytes: int = Field(64 * 1024 * 1024, ge=1024)
+    site: str = Field(
+        "local",
+        pattern=r"^[A-Za-z0-9_-]{1,64}$",
+        description="deployment name: the key-expression segment of all its messages "
+        "(sites may share a router)",
+    )
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(
+        "INFO", description="log level of the services"
+    )
+    telemetry_interval_s: float = Field(
+        1.0, gt=0, description="seconds between the telemetry reports of the edges and the cloud"
+    )
+    max_payload_bytes: int = Field(
+        64 * 1024 * 1024, ge=1024, description="largest encoded message, in bytes, a node sends or accepts"
+    )
     zenoh: ZenohSection = Field(default_factory=ZenohSection)
     edge: EdgeSection = Field(default_factory=EdgeSection)
     cloud: CloudSection = Field(default_factory=CloudSection)
