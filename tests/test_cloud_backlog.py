@@ -49,8 +49,7 @@ def test_a_full_inbox_spills_to_the_store_and_drains_in_order(tmp_path: Path) ->
 
 def test_finalize_fuses_the_inbox_and_the_backlog_and_ends(tmp_path: Path) -> None:
     """At finalize every fragment received is fused: those in memory, those waiting in the
-    store behind them, in order; one the store cannot give back is skipped, not waited for
-    (the finalize used to block on an empty inbox then)."""
+    store behind them, in order; one the store cannot give back is skipped, not waited for."""
     node = _node(tmp_path)
     fused: list[int] = []
     node._fuse = lambda frag, t_recv: fused.append(frag.seq)  # type: ignore[method-assign]
@@ -63,6 +62,11 @@ def test_finalize_fuses_the_inbox_and_the_backlog_and_ends(tmp_path: Path) -> No
     assert node.backlog() == n and len(node._backlog) == 3
     node._fuse_all_received()
     assert fused == list(range(n - 1)) and node.backlog() == 0 and node.inbox.empty()
+    # Defensive (by design a backlogged fragment is in the store): an empty inbox with only an
+    # unreadable entry behind it ends the drain, where a blocking get would wait for ever.
+    node._backlog.append(("edge0", 10_000, 0.0))
+    node._fuse_all_received()
+    assert node.backlog() == 0 and fused == list(range(n - 1))
     node.store.close()
 
 

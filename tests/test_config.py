@@ -56,7 +56,7 @@ def test_options_list_every_setting_with_its_default() -> None:
     assert list(opts) == _leaves(Settings)
     assert opts["edge.params.fusion.voxel_size_m"][0] == 0.02
     assert opts["cloud.store_path"][0] == "cloud-store/fragments.sqlite"
-    assert "re-send" in opts["edge.ack_backoff_max_s"][1] or opts["edge.ack_backoff_max_s"][1]
+    assert all(meaning for _, meaning in opts.values())  # every option says what it does
 
 
 def test_config_command_prints_the_resolved_configuration(
