@@ -408,6 +408,10 @@ class CloudFusion:
         if frag.final:
             em.final_seq = frag.seq
             em.frames_total = frag.frames_total
+        elif em.final_seq is not None and frag.seq > em.final_seq:
+            # The stream goes on past its end: a camera's edge started again under the same id
+            # (it numbers on after the stored fragments); complete again at its next final.
+            em.final_seq = em.frames_total = None
         self.fragments_received += 1
         t0 = time.perf_counter()
         if em.joined:

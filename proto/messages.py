@@ -254,6 +254,13 @@ class StreamHead(Message):
     last_frame_index: NonNegInt | None = None
     T_edge_cam_last: Annotated[np.ndarray, Array("float64", (4, 4))] | None = None
     final: bool = False
+    # The newest stored fragment, past any hole in that run (a camera's edge started again numbers
+    # on after it: its new frames are none of the stored ones): its seq, and its last frame's
+    # index, timestamp and pose. None where nothing is stored (or from an older cloud).
+    max_seq: NonNegInt | None = None
+    max_frame_index: NonNegInt | None = None
+    max_timestamp_s: float | None = None
+    T_edge_cam_max: Annotated[np.ndarray, Array("float64", (4, 4))] | None = None
 
     @model_validator(mode="after")
     def _head_complete(self) -> StreamHead:

@@ -126,7 +126,7 @@ class CloudNode(Node):
         self._ends: list[tuple[str, int, int | None]] = []  # replayed stream ends (see _ingest_fragment)
         # What each stored fragment ends with (its last frame's index and pose, final or not)
         # and each stream end the store holds: the answer to an edge that starts again.
-        self._heads: dict[str, dict[int, tuple[int, np.ndarray, bool]]] = {}
+        self._heads: dict[str, dict[int, tuple[int, np.ndarray, bool, float]]] = {}
         self._stored_ends: dict[str, int] = {}
         self.device = load_profile(cs.profile)
         # Frames offloaded by edges: tracked and fused here with the edge's own pipeline code.
@@ -269,27 +269,43 @@ class CloudNode(Node):
     def _note_stored(self, frag: Fragment) -> None:
         if not len(frag.frame_indices):
             return
-        head = (int(frag.frame_indices[-1]), frag.T_edge_frag @ frag.T_frag_cam[-1], bool(frag.final))
+        head = (
+            int(frag.frame_indices[-1]),
+            frag.T_edge_frag @ frag.T_frag_cam[-1],
+            bool(frag.final),
+            float(frag.frame_timestamps_s[-1]),
+        )
         with self._lock:
             self._heads.setdefault(frag.edge_id, {})[frag.seq] = head
 
     def stream_head(self, edge_id: str) -> StreamHead:
-        """How far ``edge_id``'s stream is stored: the unbroken run of fragments from seq 0."""
+        """How far ``edge_id``'s stream is stored: the unbroken run of fragments from seq 0, and
+        the newest fragment stored (past a hole in that run, where there is one)."""
         with self._lock:
-            heads = self._heads.get(edge_id, {})
-            n = 0
-            while n in heads:
-                n += 1
+            heads = dict(self._heads.get(edge_id, {}))
             end = self._stored_ends.get(edge_id)
+        n = 0
+        while n in heads:
+            n += 1
+        newest: dict[str, Any] = {}
+        if heads:
+            m = max(heads)
+            newest = {
+                "max_seq": m,
+                "max_frame_index": heads[m][0],
+                "T_edge_cam_max": heads[m][1],
+                "max_timestamp_s": heads[m][3],
+            }
         if n == 0:
-            return StreamHead(edge_id=edge_id, next_seq=0)
-        index, T, final = heads[n - 1]
+            return StreamHead(edge_id=edge_id, next_seq=0, **newest)
+        index, T, final, _ = heads[n - 1]
         return StreamHead(
             edge_id=edge_id,
             next_seq=n,
             last_frame_index=index,
             T_edge_cam_last=T,
             final=final or (end is not None and end < n),
+            **newest,
         )
 
     def _on_stream_query(self, query: zenoh.Query) -> None:

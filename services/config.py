@@ -110,8 +110,8 @@ class EdgeSection(_Section):
         True,
         description="ask the cloud at start how far this edge's stream is stored (a restarted edge): "
         "a recording or replay goes on after its last stored frame instead of from frame 0; a "
-        "camera numbers its fragments and frames on after the stored ones, its first frame posed "
-        "where the last stored one was",
+        "camera numbers its fragments and frames on after the newest stored ones, its first frame "
+        "posed where that one's last frame was",
     )
     resume_timeout_s: float = Field(
         30.0,

@@ -836,10 +836,12 @@ class EdgeNode(Node):
         except (ProtoError, zenoh.ZError) as e:
             self.log.warning("the cloud's stream head unreadable (%s): starting from frame 0", e)
             return None
-        if head is None or head.next_seq == 0 or head.edge_id != self.node_id:
+        if head is None or head.edge_id != self.node_id:
             return None
         if self.live and not self.source.repeats_on_restart:
-            return head  # a camera's new frames: see _continue_live
+            return head if head.max_seq is not None else None  # a camera's new frames: _continue_live
+        if head.next_seq == 0:
+            return None
         if head.final:
             self.log.info("stream already complete in the cloud's store (%d fragments)", head.next_seq)
         else:
@@ -848,32 +850,31 @@ class EdgeNode(Node):
             )
         return head
 
-    def _continue_live(self, head: StreamHead) -> int:
-        """A camera's edge started again while the cloud holds its stream's first fragments:
-        go on after them instead of numbering from 0 again (the cloud would take the new
-        fragments for re-sent copies of the stored ones, and drop them). Nothing links the new
-        frames to the stored ones, so the first is posed where the last stored one was: right
-        for a camera that did not move while its edge was down, and off by the motion if it did.
-        Frame indices go on after the stored ones'. Returns that index offset."""
-        if head.final:
-            raise SourceError(
-                f"{self.node_id}'s stream already ended in the cloud's store ({head.next_seq} "
-                "fragments, the last one final): a camera cannot add to it; start it under another "
-                "edge.id, or with an empty cloud store"
-            )
-        assert head.T_edge_cam_last is not None and head.last_frame_index is not None
-        self.pipeline.start_at(head.T_edge_cam_last, head.next_seq)
+    def _continue_live(self, head: StreamHead) -> tuple[int, float | None]:
+        """A camera's edge started again while the cloud holds fragments of its stream: go on
+        after the newest of them instead of numbering from 0 again (the cloud would take the
+        new fragments for re-sent copies of the stored ones, and drop them). Nothing links the
+        new frames to the stored ones, so the first is posed where the newest stored one was:
+        right for a camera that did not move while its edge was down, off by the motion if it
+        did. Frame indices and timestamps go on after the stored ones' (a camera numbers and
+        clocks its frames from its own start). A stream that had ended is opened again (the
+        cloud counts it complete again at its next final fragment). Returns the index the first
+        new frame takes and the stored timestamp it follows (None: unknown)."""
+        assert head.max_seq is not None and head.max_frame_index is not None
+        assert head.T_edge_cam_max is not None
+        self.pipeline.start_at(head.T_edge_cam_max, head.max_seq + 1)
         self.stream_continued = True
         self.log.warning(
-            "the cloud holds fragments 0..%d of this camera's stream: going on with fragment %d and "
-            "frame %d, the first frame posed where frame %d was (assumed: the camera did not move "
-            "while this edge was down)",
-            head.next_seq - 1,
-            head.next_seq,
-            head.last_frame_index + 1,
-            head.last_frame_index,
+            "the cloud holds fragments of this camera's stream up to %d%s: going on with fragment %d "
+            "and frame %d, the first frame posed where frame %d was (assumed: the camera did not "
+            "move while this edge was down)",
+            head.max_seq,
+            ", where it had ended (opened again)" if head.final else "",
+            head.max_seq + 1,
+            head.max_frame_index + 1,
+            head.max_frame_index,
         )
-        return head.last_frame_index + 1
+        return head.max_frame_index + 1, head.max_timestamp_s
 
     def _finish_stream(self) -> None:
         """The stream's last frame was fused here, so a fragment is open to close the stream."""
@@ -1133,9 +1134,13 @@ class EdgeNode(Node):
         # A peer that only serves measures its uplink too: it may forward frames to the cloud.
         self._probe_links()
         head = self._stored_head()
-        index_offset = 0
+        # A camera's stream that goes on after the stored fragments: its frames renumbered and
+        # re-timed from the first one on (offsets set then).
+        next_index: int | None = None
+        after_s: float | None = None
+        shift: tuple[int, float] | None = None
         if head is not None and self.live and not self.source.repeats_on_restart:
-            index_offset, head = self._continue_live(head), None
+            (next_index, after_s), head = self._continue_live(head), None
         self.every(self.settings.telemetry_interval_s, self._telemetry)
         self.every(min(0.5, self.settings.edge.ack_timeout_s / 2), self._resend_due)
         # A live source paces itself (and drops late frames); a recording is paced here.
@@ -1143,8 +1148,12 @@ class EdgeNode(Node):
         for frame in [] if self.settings.edge.serve_only else self.source:
             if self.stop.is_set():
                 break
-            if index_offset:
-                frame.index += index_offset
+            if next_index is not None:
+                if shift is None:  # one camera period after the newest stored frame
+                    dt = 0.0 if after_s is None else after_s + 1.0 / self.source.fps_hz - frame.timestamp_s
+                    shift = (next_index - frame.index, dt)
+                frame.index += shift[0]
+                frame.timestamp_s += shift[1]
             if head is not None:  # already in the cloud's store: only the last one is read
                 self.frames_seen += 1
                 self.frames_resumed += 1
@@ -1179,7 +1188,10 @@ class EdgeNode(Node):
                 self._fall_back(f"{self.mode} {why}")
                 self._pace_offset_s += time.time() - t0
             # The stream's last frame is fused here, so that its final fragment is ours.
-            want = "local" if last else self._wanted_mode()
+            # A camera's stream that goes on after a restart is posed here first: an offload
+            # target would start it from the identity (there is no frame yet to hand over).
+            first_continued = self.stream_continued and self._last_frame is None
+            want = "local" if last or first_continued else self._wanted_mode()
             if want != self.mode:
                 self._switch(want)
             if self.mode != "local":

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from proto import encode
 from services.cloud import CloudNode
 from services.config import Settings
@@ -215,3 +217,34 @@ def test_zenoh_callback_threads_take_the_fast_paths_priority(tmp_path: Path) -> 
     node.store.close()
     assert seen == [node.settings.cloud.fast_path_nice]
     assert threading.get_native_id() not in node._fast_tids  # the caller's thread only
+
+
+def test_a_stream_that_goes_on_past_its_end_is_open_again() -> None:
+    """A camera's edge started again after its stream ended numbers on after the final fragment:
+    the stream is not complete until its next final one."""
+    from cloud_node.fusion import CloudFusion
+
+    cf = CloudFusion()
+    cf.add_fragment(make_fragment(seq=0, final=False, frames_total=None))
+    cf.add_fragment(make_fragment(seq=1, final=True, frames_total=20))
+    em = cf.edges[make_fragment().edge_id]
+    assert em.complete() and em.final_seq == 1
+    cf.add_fragment(make_fragment(seq=2, final=False, frames_total=None))
+    assert not em.complete() and em.final_seq is None and em.frames_total is None
+    cf.add_fragment(make_fragment(seq=3, final=True, frames_total=40))
+    assert em.complete() and (em.final_seq, em.frames_total) == (3, 40)
+
+
+def test_the_stream_head_names_the_unbroken_run_and_the_newest_fragment(tmp_path: Path) -> None:
+    node = _node(tmp_path)
+    for seq in (0, 1, 2, 4):
+        node._note_stored(make_fragment(seq=seq, final=False, frames_total=None))
+    edge = make_fragment().edge_id
+    head = node.stream_head(edge)
+    last = make_fragment(seq=4)
+    assert head.next_seq == 3 and head.max_seq == 4
+    assert head.max_frame_index == int(last.frame_indices[-1])
+    assert head.max_timestamp_s == float(last.frame_timestamps_s[-1])
+    assert np.allclose(head.T_edge_cam_max, last.T_edge_frag @ last.T_frag_cam[-1])
+    assert node.stream_head("nobody").max_seq is None
+    node.store.close()

@@ -660,15 +660,25 @@ def test_a_restarted_camera_edge_goes_on_after_the_stored_fragments(
     small_scene: Path, tmp_path: Path
 ) -> None:
     """A camera's edge (a live source whose frames start again from 0 when it is opened again)
-    restarts while the cloud holds fragments 0..2 of its stream: it numbers its fragments and
-    frames on after them, its first frame posed where the last stored one was, so that nothing
-    it sends is taken for a re-sent copy (and dropped). A stream that already ended is refused."""
+    restarts while the cloud holds fragments 0..2 and 4 of its stream (3 died unacknowledged with
+    the old run): it numbers its fragments, frames and timestamps on after the newest, its first
+    frame posed where that one's last frame was and fused here even though its placement is
+    the cloud, so that nothing it sends is taken for a re-sent copy (and dropped) and the cloud
+    continues from that pose, not from the identity."""
     from proto import StreamHead
-    from services.edge import SourceError
 
     T_last = np.eye(4)
     T_last[:3, 3] = [0.5, -0.2, 1.0]
-    head = StreamHead(edge_id="edge0", next_seq=3, last_frame_index=29, T_edge_cam_last=T_last, final=False)
+    head = StreamHead(
+        edge_id="edge0",
+        next_seq=3,
+        last_frame_index=29,
+        T_edge_cam_last=np.eye(4),
+        max_seq=4,
+        max_frame_index=49,
+        max_timestamp_s=4.9,
+        T_edge_cam_max=T_last,
+    )
     s = Settings()
     s.edge.dataset = f"replay:{small_scene}@4"
     s.edge.spill_dir = tmp_path / "spill"
@@ -676,11 +686,12 @@ def test_a_restarted_camera_edge_goes_on_after_the_stored_fragments(
     s.edge.params.fragment_frames = 5
     bus = FakeBus()
     cloud = FakeCloud(bus, Keys(s.site), s.edge.params, None)
-    stored = [make_stored(seq) for seq in range(3)]
+    stored = [make_stored(seq) for seq in (0, 1, 2, 4)]
     for f in stored:
         cloud.store[("edge0", f.seq)] = f
     edge = EdgeNode(s)
     edge.source.repeats_on_restart = False  # as a camera: frames from 0 again
+    edge.placement = "cloud"  # as if the scheduler said so
     edge.session = _HeadSession(bus, head)  # type: ignore[assignment]
     runner = threading.Thread(target=edge.main_loop, daemon=True)
     runner.start()
@@ -694,25 +705,24 @@ def test_a_restarted_camera_edge_goes_on_after_the_stored_fragments(
         runner.join(10)
         cloud.close()
     st = edge.stats()
-    assert st["stream_continued"] and st["fragments_unacked"] == 0, st
-    new = [f for (e, seq), f in sorted(cloud.store.items()) if seq >= 3]
-    assert new and [f.seq for f in new] == list(range(3, 3 + len(new)))
+    assert st["stream_continued"] and st["fragments_unacked"] == 0 and st["frames_offloaded"] > 0, st
+    new = [f for (e, seq), f in sorted(cloud.store.items()) if seq >= 5]
+    assert len(new) >= 2 and [f.seq for f in new] == list(range(5, 5 + len(new)))
     assert all(cloud.store[("edge0", f.seq)] is f for f in stored)  # the stored ones untouched
-    assert new[-1].final
+    assert ("edge0", 3) not in cloud.store and new[-1].final
     indices = np.concatenate([f.frame_indices for f in new])
-    assert indices.min() >= 30 and len(np.unique(indices)) == len(indices)
-    assert np.allclose(new[0].T_edge_frag @ new[0].T_frag_cam[0], T_last)
-
-    ended = head.model_copy(update={"final": True})
-    again = EdgeNode(s)
-    again.source.repeats_on_restart = False
-    again.session = _HeadSession(FakeBus(), ended)  # type: ignore[assignment]
-    try:
-        with pytest.raises(SourceError, match="already ended"):
-            again.main_loop()
-    finally:
-        again.stop.set()
-        again.source.close()
+    assert indices[0] == 50 and np.all(np.diff(indices) > 0)
+    stamps = np.concatenate([f.frame_timestamps_s for f in new])
+    assert stamps[0] == pytest.approx(4.9 + 1 / edge.source.fps_hz) and np.all(np.diff(stamps) > 0)
+    poses = [f.T_edge_frag @ T for f in new for T in f.T_frag_cam]
+    assert np.allclose(poses[0], T_last)  # posed and fused here first
+    # The cloud's part goes on from there: about a frame's motion per frame (the room circles at
+    # 8 cm a frame; the source drops frames while the edge waits), no jump to the origin.
+    per_frame = [
+        np.linalg.norm(b[:3, 3] - a[:3, 3]) / (j - i)
+        for a, b, i, j in zip(poses, poses[1:], indices, indices[1:], strict=False)
+    ]
+    assert max(per_frame) < 0.15, per_frame
 
 
 def make_stored(seq: int) -> Fragment:
