@@ -143,12 +143,17 @@ SCENARIOS: dict[str, Scenario] = {
     for s in (
         Scenario(
             "weak-edge-fast-link",
-            "a Jetson-class camera at half the host's speed on 100 Mbit/s, 320x240 frames (its own "
-            "tracking and fusion take longer than the camera's 0.1 s); an idle laptop peer",
+            "a Jetson-class camera at half the host's speed on 100 Mbit/s, 320x240 frames at 15 Hz "
+            "(its own tracking and fusion, about 85 ms a frame, take longer than the camera's 67 ms); "
+            "an idle laptop peer",
             (EdgeSpec("jetson-orin-nano", cpu_share=0.5), EdgeSpec("laptop-cpu", camera=False)),
             peer="edge1",
             width=320,
             height=240,
+            # 15 Hz, not 10 (until 2026-12-24): since the compiled kernels the half-speed edge
+            # tracks and fuses a 320x240 frame in 81-88 ms (p50), so at 10 Hz it nearly kept up
+            # (8.9 s for 8 s of frames) and was no longer weak for the work.
+            fps_hz=15.0,
         ),
         Scenario(
             "strong-edge-slow-link",
