@@ -62,6 +62,9 @@ from services.priority import SessionBoost
 from services.runtime import BLOCK, Node, cpu_load
 
 TRACE_FRAGMENTS = 5000  # the latest fragments whose latency breakdown is kept (cloud_stats.json)
+#: Waits before each further try to read a backlogged fragment the store failed to give back
+#: (a transient disk error); after the last, it is left in the store, where a restart finds it.
+READ_RETRY_S = (0.2, 0.5, 1.0, 2.0)
 TIMELINE_STAGES = 5000  # the first main-thread stages kept with their start times (cloud_stats.json)
 
 
@@ -113,6 +116,10 @@ class CloudNode(Node):
         self.rejected = 0
         self.duplicates = 0
         self.store_errors = 0  # received fragments the store failed to take (never acked)
+        self.store_read_errors = 0  # failed reads of backlogged fragments (each retried)
+        self.fragments_unread = 0  # backlogged fragments given up after READ_RETRY_S (still stored)
+        self._read_tries: dict[tuple[str, int], int] = {}
+        self._refill_after = 0.0  # monotonic time of the next read try after a failed one
         self.last_reject_reason = ""
         self.reloaded = 0
         self.mesh_seq = 0
@@ -358,18 +365,52 @@ class CloudNode(Node):
                 item = self.inbox.get_nowait()
             except queue.Empty:
                 if self.backlog():
+                    time.sleep(min(max(0.0, self._refill_after - time.monotonic()), max(READ_RETRY_S)))
                     continue
                 return
             self._fuse(*item)
 
     def _refill(self) -> None:
-        """Main thread: move backlogged fragments from the store into the inbox while it has room."""
+        """Main thread: move backlogged fragments from the store into the inbox while it has room.
+
+        A read the store fails (a disk error) is tried again after each of ``READ_RETRY_S``,
+        the fragment first in line meanwhile (nothing behind it is fused out of order); after
+        the last try it is logged and left in the store, where the next restart reloads it."""
         while True:
             with self._lock:
-                if not self._backlog or self.inbox.full():
+                if not self._backlog or self.inbox.full() or time.monotonic() < self._refill_after:
                     return
-                edge_id, seq, t_recv = self._backlog.popleft()
-                payload = self.store.get(edge_id, seq)
+                edge_id, seq, t_recv = self._backlog[0]
+                try:
+                    payload = self.store.get(edge_id, seq)
+                except (sqlite3.Error, OSError) as e:
+                    self.store_read_errors += 1
+                    tries = self._read_tries.get((edge_id, seq), 0)
+                    if tries < len(READ_RETRY_S):
+                        self._read_tries[(edge_id, seq)] = tries + 1
+                        self._refill_after = time.monotonic() + READ_RETRY_S[tries]
+                        self.log.error(
+                            "backlogged fragment %s/%d not read (%s): trying again in %.2g s",
+                            edge_id,
+                            seq,
+                            e,
+                            READ_RETRY_S[tries],
+                        )
+                        return
+                    self._backlog.popleft()
+                    del self._read_tries[(edge_id, seq)]
+                    self.fragments_unread += 1
+                    self.log.error(
+                        "backlogged fragment %s/%d not read after %d tries (%s): not fused now; "
+                        "it stays in the store, and a restart fuses it",
+                        edge_id,
+                        seq,
+                        tries + 1,
+                        e,
+                    )
+                    continue
+                self._backlog.popleft()
+                self._read_tries.pop((edge_id, seq), None)
                 if payload is None:  # cannot happen: it was stored before it was queued
                     self.log.error("backlogged fragment %s/%d is not in the store", edge_id, seq)
                     continue
@@ -911,6 +952,8 @@ class CloudNode(Node):
             "open_ms_total": self.open_s * 1e3,
             "fragments_duplicate": self.duplicates,
             "fragments_store_errors": self.store_errors,
+            "fragments_store_read_errors": self.store_read_errors,
+            "fragments_unread": self.fragments_unread,
             "fragments_reloaded": self.reloaded,
             "frames_offloaded_received": self.workers.frames_received,
             "frames_offloaded_rejected": self.frames_rejected + self.workers.frames_rejected,

@@ -343,6 +343,7 @@ class EdgeNode(Node):
         self._relay_lost = threading.Event()
         self.frames_replayed = 0
         self.offload_fallbacks = 0
+        self.last_offload_fallback = ""  # why the last offload session was taken back here
         self.fragments_remote = 0
         self.local_ms: list[float] = []  # per local frame, throttle stall included
         self.offload_ms: list[float] = []  # per offloaded frame: encoding (compute) only
@@ -794,8 +795,14 @@ class EdgeNode(Node):
             self._fall_back(f"{self.mode} did not close offload session {end.session} within {timeout:.0f} s")
             return
         if done.T_edge_cam_last is None and end.frames_sent > 0:
-            # A target that restarted: it has no session, its part of it died with it.
-            self._fall_back(f"{self.mode} does not know offload session {end.session}")
+            # A target that restarted (it has no session, its part of it died with it), or one
+            # that kept nothing of the session (its start never came, or its first fragment could
+            # not be stored): every frame of it is processed here again.
+            if done.packets_processed is None:
+                why = f"does not know offload session {end.session}"
+            else:
+                why = f"kept none of the {end.frames_sent} frames of offload session {end.session}"
+            self._fall_back(f"{self.mode} {why}")
             return
         # Never behind our own count: a target that lost the session must not reuse numbers.
         next_seq = max(done.next_fragment_seq, self.pipeline.next_seq)
@@ -922,6 +929,7 @@ class EdgeNode(Node):
                 self.pipeline.next_seq = next_seq  # the session began the stream
         self.fragments_remote += remote
         self.offload_fallbacks += 1
+        self.last_offload_fallback = why
         self.log.warning(
             "%s: falling back to local, re-processing %d frames of session %d from fragment %d",
             why,
@@ -1299,6 +1307,7 @@ class EdgeNode(Node):
             "placement_switches": self.switches,
             "offload_errors": self.offload_errors,
             "offload_fallbacks": self.offload_fallbacks,
+            "last_offload_fallback": self.last_offload_fallback,
             "frames_replayed": self.frames_replayed,
             "replay_kept": len(self.replay),
             "fragments_acked": acked,

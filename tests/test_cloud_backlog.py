@@ -3,9 +3,11 @@ keys and are read back from the store in arrival order (services/cloud.py)."""
 
 from __future__ import annotations
 
+import sqlite3
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from proto import encode
 from services.cloud import CloudNode
@@ -18,6 +20,23 @@ def _node(tmp_path: Path) -> CloudNode:
     s.cloud.store_path = tmp_path / "store.sqlite"
     s.cloud.output_dir = tmp_path / "out"
     return CloudNode(s)
+
+
+def _full_inbox_and_three_backlogged(
+    tmp_path: Path, unstored_last: bool = False
+) -> tuple[CloudNode, list[int], int]:
+    """A node whose inbox is full with three fragments backlogged behind it; ``fused`` collects
+    the seqs it fuses (``unstored_last``: the last backlogged payload was never stored)."""
+    node = _node(tmp_path)
+    fused: list[int] = []
+    node._fuse = lambda frag, t_recv: fused.append(frag.seq)  # type: ignore[method-assign]
+    n = node.inbox.maxsize + 3
+    for seq in range(n):
+        frag = make_fragment(seq=seq, final=False, frames_total=None)
+        if not (unstored_last and seq == n - 1):
+            node.store.put(frag.edge_id, seq, encode(frag))
+        node._enqueue(frag, float(seq))
+    return node, fused, n
 
 
 def test_a_full_inbox_spills_to_the_store_and_drains_in_order(tmp_path: Path) -> None:
@@ -52,15 +71,7 @@ def test_a_full_inbox_spills_to_the_store_and_drains_in_order(tmp_path: Path) ->
 def test_finalize_fuses_the_inbox_and_the_backlog_and_ends(tmp_path: Path) -> None:
     """At finalize every fragment received is fused: those in memory, those waiting in the
     store behind them, in order; one the store cannot give back is skipped, not waited for."""
-    node = _node(tmp_path)
-    fused: list[int] = []
-    node._fuse = lambda frag, t_recv: fused.append(frag.seq)  # type: ignore[method-assign]
-    n = node.inbox.maxsize + 3
-    for seq in range(n):
-        frag = make_fragment(seq=seq, final=False, frames_total=None)
-        if seq != n - 1:  # the last backlogged entry: its payload is not in the store
-            node.store.put(frag.edge_id, seq, encode(frag))
-        node._enqueue(frag, float(seq))
+    node, fused, n = _full_inbox_and_three_backlogged(tmp_path, unstored_last=True)
     assert node.backlog() == n and len(node._backlog) == 3
     node._fuse_all_received()
     assert fused == list(range(n - 1)) and node.backlog() == 0 and node.inbox.empty()
@@ -70,6 +81,47 @@ def test_finalize_fuses_the_inbox_and_the_backlog_and_ends(tmp_path: Path) -> No
     node._fuse_all_received()
     assert node.backlog() == 0 and fused == list(range(n - 1))
     node.store.close()
+
+
+def test_a_store_read_error_is_tried_again_then_left_in_the_store(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A backlogged fragment the store fails to read (a disk error) does not end the main loop:
+    it stays first in line and is read again after a wait; one that never reads is given up
+    after the last try (logged, counted) and those behind it are fused. It is still stored, so
+    the restarted cloud reloads it."""
+    import services.cloud as cloud_mod
+
+    monkeypatch.setattr(cloud_mod, "READ_RETRY_S", (0.01, 0.01))
+    node, fused, n = _full_inbox_and_three_backlogged(tmp_path)
+    real_get = node.store.get
+    fails = {n - 3: 1, n - 2: 99}  # the first backlogged read fails once, the second always
+
+    def flaky_get(edge_id: str, seq: int) -> bytes | None:
+        if fails.get(seq, 0) > 0:
+            fails[seq] -= 1
+            raise sqlite3.OperationalError("disk I/O error")
+        return real_get(edge_id, seq)
+
+    node.store.get = flaky_get  # type: ignore[method-assign]
+    while not node.inbox.empty():
+        fused.append(node.inbox.get_nowait()[0].seq)
+    node._refill()  # as the main loop calls it: the error is caught, the entry kept first
+    assert node.store_read_errors == 1 and node.inbox.empty() and len(node._backlog) == 3
+    node._refill()  # within the wait: not read again yet
+    assert node.store_read_errors == 1
+    node._fuse_all_received()
+    assert fused == [*range(n - 2), n - 1]
+    st = node.stats()
+    assert st["fragments_store_read_errors"] == 1 + 3 and st["fragments_unread"] == 1
+    assert node.backlog() == 0
+    node.store.close()
+    again = _node(tmp_path)
+    reloaded: list[int] = []
+    again.fusion.add_fragment = lambda frag: reloaded.append(frag.seq)  # type: ignore[method-assign]
+    again._reload()
+    assert reloaded == list(range(n)) and again.reloaded == n
+    again.store.close()
 
 
 def test_a_replayed_stream_end_on_a_stored_seq_completes_the_stream(tmp_path: Path) -> None:

@@ -387,6 +387,9 @@ def test_a_fragment_the_cloud_could_not_store_is_made_again_by_the_edge(
     st = edge.stats()
     assert cloud.fail_store_seq is None and cloud.workers.fragments_failed == 1
     assert st["offload_fallbacks"] == 1 and st["frames_replayed"] > 0, st
+    # The session was known: with nothing of it kept (its first fragment failed), the edge says so.
+    kept_none = "kept none of the" in st["last_offload_fallback"]
+    assert kept_none == (fail_seq == 0) and "does not know" not in st["last_offload_fallback"], st
     assert st["fragments_unacked"] == 0 and st["replay_kept"] == 0
 
 
