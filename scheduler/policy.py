@@ -549,8 +549,10 @@ def choose_dvfs_level(profile: DeviceProfile, t_exec_top_s: float, deadline_s: f
 
 Key = tuple[float, ...]
 # One allowed choice of one edge: its ranking key (summed lexicographically over edges), the
-# target whose capacity it uses (None for local) and its index in the edge's option list.
-_Candidate = tuple[Key, str | None, int]
+# target whose capacity it uses (None for local), its index in the edge's option list and the
+# frames a second of the target's spare capacity it must fit in (the edge's rate; less for the
+# placement it holds, within the hysteresis band).
+_Candidate = tuple[Key, str | None, int, float]
 
 
 def _add(a: Key, b: Key) -> Key:
@@ -574,9 +576,7 @@ def _regret(cands: Sequence[_Candidate], width: int) -> Key:
     return _sub(cands[1][0], cands[0][0])
 
 
-def _solve_exact(
-    demands: Sequence[float], cands: Sequence[Sequence[_Candidate]], spare: Mapping[str, float]
-) -> list[int]:
+def _solve_exact(cands: Sequence[Sequence[_Candidate]], spare: Mapping[str, float]) -> list[int]:
     """Branch and bound over all combinations: exact, with the sum of per-edge minima as bound."""
     n = len(cands)
     width = len(cands[0][0][0])
@@ -598,27 +598,25 @@ def _solve_exact(
                 best_total, best_choice = acc, list(choice)
             return
         i = order[pos]
-        for key, target_id, option_index in cands[i]:
+        for key, target_id, option_index, demand in cands[i]:
             total = _add(acc, key)
             if best_total is not None and _add(total, suffix[pos + 1]) >= best_total:
                 break  # candidates are sorted by key: the rest are no better
-            if not _fits(used, spare, target_id, demands[i]):
+            if not _fits(used, spare, target_id, demand):
                 continue
             if target_id is not None:
-                used[target_id] = used.get(target_id, 0.0) + demands[i]
+                used[target_id] = used.get(target_id, 0.0) + demand
             choice[i] = option_index
             dfs(pos + 1, total)
             if target_id is not None:
-                used[target_id] -= demands[i]
+                used[target_id] -= demand
 
     dfs(0, zero)
     # Local never uses capacity, so the all-local leaf is always reachable.
     return best_choice
 
 
-def _solve_greedy(
-    demands: Sequence[float], cands: Sequence[Sequence[_Candidate]], spare: Mapping[str, float]
-) -> list[int]:
+def _solve_greedy(cands: Sequence[Sequence[_Candidate]], spare: Mapping[str, float]) -> list[int]:
     """Greedy by regret: repeatedly settle the edge that would lose most by not getting its best."""
     n = len(cands)
     width = len(cands[0][0][0])
@@ -628,21 +626,20 @@ def _solve_greedy(
     while remaining:
         pick_pos, pick_cand, pick_regret = 0, None, None
         for pos, i in enumerate(remaining):
-            fitting = [c for c in cands[i] if _fits(used, spare, c[1], demands[i])]
+            fitting = [c for c in cands[i] if _fits(used, spare, c[1], c[3])]
             regret = _regret(fitting, width)
             if pick_regret is None or regret > pick_regret:
                 pick_pos, pick_cand, pick_regret = pos, fitting[0], regret
         i = remaining.pop(pick_pos)
         assert pick_cand is not None
-        _, target_id, option_index = pick_cand
+        _, target_id, option_index, demand = pick_cand
         if target_id is not None:
-            used[target_id] = used.get(target_id, 0.0) + demands[i]
+            used[target_id] = used.get(target_id, 0.0) + demand
         choice[i] = option_index
     return choice
 
 
 def _solve(
-    demands: Sequence[float],
     cands: Sequence[Sequence[_Candidate]],
     spare: Mapping[str, float],
     *,
@@ -654,14 +651,14 @@ def _solve(
     cands = [sorted(c, key=lambda cand: (cand[0], cand[2])) for c in cands]
     combinations = math.prod(len(c) for c in cands)
     if len(cands) <= exact_max_edges and combinations <= exact_max_combinations:
-        return _solve_exact(demands, cands, spare)
-    return _solve_greedy(demands, cands, spare)
+        return _solve_exact(cands, spare)
+    return _solve_greedy(cands, spare)
 
 
-def _candidates(options: Sequence[OptionCost], keys: Sequence[Key]) -> list[_Candidate]:
+def _candidates(options: Sequence[OptionCost], keys: Sequence[Key], fps: float) -> list[_Candidate]:
     """Local (index 0) always; an offload only when feasible on its own."""
     return [
-        (key, option.target_id, index)
+        (key, option.target_id, index, fps)
         for index, (option, key) in enumerate(zip(options, keys, strict=True))
         if index == 0 or option.feasible
     ]
@@ -672,6 +669,8 @@ def _no_offload_chains(
     options: Sequence[Sequence[OptionCost]],
     chosen: list[int],
     current: Sequence[int | None] | None = None,
+    spare: Mapping[str, float] | None = None,
+    demands: Sequence[Mapping[int, float]] | None = None,
 ) -> list[int]:
     """A peer that takes another edge's frames fuses its own frames itself.
 
@@ -681,10 +680,22 @@ def _no_offload_chains(
     (each edge's current option index, or None) edges that keep their placement are settled
     first, and an edge whose new choice conflicts keeps its current one if that still fits:
     a new offload must not push a serving peer, or an offloading edge, off its placement (that
-    was a source of flapping: the pushed edge's capacity as a peer then flips back).
+    was a source of flapping: the pushed edge's capacity as a peer then flips back). With
+    ``spare`` (and ``demands[k][j]``, the rate option ``j`` of edge ``k`` takes of its target,
+    else the edge's rate), an edge moved off its choice keeps its current option only if that
+    target still has room beside the others' choices.
     """
     n = len(edges)
     held = list(current) if current is not None else [None] * n
+
+    def demand(k: int, j: int) -> float:
+        return demands[k].get(j, edges[k].fps_target) if demands is not None else edges[k].fps_target
+
+    used: dict[str, float] = {}
+    for k in range(n):
+        tid = options[k][chosen[k]].target_id
+        if tid is not None:
+            used[tid] = used.get(tid, 0.0) + demand(k, chosen[k])
 
     def moved(k: int) -> bool:
         return held[k] is not None and held[k] != chosen[k]
@@ -693,7 +704,11 @@ def _no_offload_chains(
     offloading: set[str] = set()
     serving: set[str] = set()
     for k in order:
-        tries = [chosen[k]] + ([held[k]] if held[k] is not None else []) + [0]
+        first = chosen[k]
+        was = options[k][first].target_id
+        if was is not None:
+            used[was] -= demand(k, first)  # counted again below for what this edge ends with
+        tries = [first] + ([held[k]] if held[k] is not None else []) + [0]
         for j in tries:
             option = options[k][j]
             if option.placement == LOCAL:
@@ -701,11 +716,16 @@ def _no_offload_chains(
                 break
             if edges[k].edge_id in serving or option.target_id in offloading:
                 continue
+            if j != first and spare is not None and not _fits(used, spare, option.target_id, demand(k, j)):
+                continue  # its capacity went to the others' choices
             chosen[k] = j
             offloading.add(edges[k].edge_id)
             if option.placement.startswith(PEER_PREFIX) and option.target_id is not None:
                 serving.add(option.target_id)
             break
+        tid = options[k][chosen[k]].target_id
+        if tid is not None:
+            used[tid] = used.get(tid, 0.0) + demand(k, chosen[k])
     return chosen
 
 
@@ -735,10 +755,12 @@ def assign(
     if len(set(ids)) != len(ids):
         raise PolicyError(f"duplicate edge_id in {ids}")
     options = [options_for(e, targets, weights, max_latency_s=max_latency_s, relays=relays) for e in edges]
-    cands = [_candidates(opts, [(0.0 if o.feasible else 1.0, o.cost) for o in opts]) for opts in options]
+    cands = [
+        _candidates(opts, [(0.0 if o.feasible else 1.0, o.cost) for o in opts], e.fps_target)
+        for e, opts in zip(edges, options, strict=True)
+    ]
     spare = {t.target_id: t.spare_fps for t in targets}
     chosen = _solve(
-        [e.fps_target for e in edges],
         cands,
         spare,
         exact_max_edges=exact_max_edges,
@@ -979,10 +1001,10 @@ class Scheduler:
         ]
         gates = [self._gate(e, opts, now_s) for e, opts in zip(edges, options, strict=True)]
         cands = [self._candidates(e, opts, gate) for e, opts, gate in zip(edges, options, gates, strict=True)]
+        spare = {t.target_id: t.spare_fps for t in targets}
         chosen = _solve(
-            [e.fps_target for e in edges],
             cands,
-            {t.target_id: t.spare_fps for t in targets},
+            spare,
             exact_max_edges=self.exact_max_edges,
             exact_max_combinations=self.exact_max_combinations,
         )
@@ -991,7 +1013,9 @@ class Scheduler:
             next((j for j, o in enumerate(opts) if o.placement == gate.current), None)
             for opts, gate in zip(options, gates, strict=True)
         ]
-        chosen = _no_offload_chains(edges, options, chosen, held)
+        chosen = _no_offload_chains(
+            edges, options, chosen, held, spare, [{c[2]: c[3] for c in cs} for cs in cands]
+        )
         decisions: dict[str, Decision] = {}
         for edge, opts, j, gate in zip(edges, options, chosen, gates, strict=True):
             decisions[edge.edge_id] = self._decision(edge, opts, opts[j], now_s, gate)
@@ -1079,13 +1103,21 @@ class Scheduler:
             return 0.0 if o.feasible else 1.0 + min(o.bottleneck_s / period_s, 1e6)
 
         keys: list[Key] = []
+        demands: list[float] = []
         for o in opts:
             if o.placement == gate.current:
                 held = 0.0 if gate.current_ok else infeasibility(o) * (1.0 - h)
                 keys.append((0.0, held, o.cost * (1.0 - h)))
+                # Within the band the held target keeps it with 1/(1 + h) of the rate spare
+                # (``_holds_up``): the capacity constraint asks no more of it.
+                demands.append(edge.fps_target / (1.0 + h) if gate.current_ok else edge.fps_target)
             else:
                 keys.append((0.0 if o.placement in gate.allowed else 1.0, infeasibility(o), o.cost))
-        return [(key, o.target_id, i) for i, (o, key) in enumerate(zip(opts, keys, strict=True))]
+                demands.append(edge.fps_target)
+        return [
+            (key, o.target_id, i, fps)
+            for i, (o, key, fps) in enumerate(zip(opts, keys, demands, strict=True))
+        ]
 
     def _overloaded_offloads(
         self,
@@ -1225,7 +1257,11 @@ class Scheduler:
         if chosen.placement == LOCAL:
             profile = edge.profile
             t_exec_top_s = edge.t_exec_local_s * edge.current_frequency_hz / profile.top_level.frequency_hz
-            dvfs = choose_dvfs_level(profile, t_exec_top_s, edge.frame_period_s)
+            # Local work's latency is its execution: with a latency limit, that is a deadline too.
+            deadline_s = edge.frame_period_s
+            if self.max_latency_s is not None:
+                deadline_s = min(deadline_s, self.max_latency_s)
+            dvfs = choose_dvfs_level(profile, t_exec_top_s, deadline_s)
         return Decision(
             edge_id=edge.edge_id,
             placement=chosen.placement,

@@ -83,8 +83,13 @@ class SchedulerNode(Node):
         self._prior_px: int | None = None
         self._lock = threading.Lock()
         self._decide_now = threading.Event()  # a node lost or a new edge: decide before the interval
-        self._seq = 0
+        # Decisions are numbered on from the wall clock's milliseconds at start: an edge takes
+        # only a decision numbered above the last it took (a late or repeated one is ignored),
+        # so a restarted scheduler's numbers must lie above its predecessor's (they do while it
+        # sent fewer than 1000 decisions a second; it sends about one per edge every 2 s).
+        self._seq = time.time_ns() // 1_000_000
         self._last_sent: dict[str, tuple[str, float]] = {}
+        self.dvfs: dict[str, dict[str, Any] | None] = {}
         self.telemetry_received = 0
         self.telemetry_rejected = 0
         self.decisions_published = 0
@@ -323,11 +328,10 @@ class SchedulerNode(Node):
                 continue
             if last is not None and last[0] != d.placement:
                 self.changes += 1
-            self._seq += 1
             msg = Decision(
                 edge_id=eid,
                 placement=d.placement,
-                seq=self._seq,
+                seq=self._next_seq(),
                 unix_s=now,
                 reason=d.reason[:500],
                 costs={k: float(v) for k, v in d.costs_by_option.items()},
@@ -335,9 +339,23 @@ class SchedulerNode(Node):
                 frequency_hz=d.dvfs.frequency_hz if d.dvfs else None,
             )
             self.session.put(self.keys.decision(eid), encode(msg), congestion_control=BLOCK)
+            self.dvfs[eid] = None
+            if d.dvfs is not None:
+                self.dvfs[eid] = {
+                    "level": d.dvfs.level_index,
+                    "frequency_hz": d.dvfs.frequency_hz,
+                    "meets_deadline": d.dvfs.meets_deadline,
+                    "energy_j_per_frame": d.dvfs.energy_j,
+                    "energy_top_j_per_frame": d.dvfs.energy_top_j,
+                    "saved_j_per_frame": d.dvfs.saved_j,
+                }
             self._last_sent[eid] = (d.placement, now)
             self.placements[eid] = d.placement
             self.decisions_published += 1
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
 
     def _publish_fixed(self, placement: str, now: float) -> None:
         """The configured placement for every edge heard from; ``peer:<id>`` (or
@@ -361,11 +379,10 @@ class SchedulerNode(Node):
                 continue
             if last is not None and last[0] != effective:
                 self.changes += 1
-            self._seq += 1
             msg = Decision(
                 edge_id=eid,
                 placement=effective,
-                seq=self._seq,
+                seq=self._next_seq(),
                 unix_s=now,
                 reason="fixed by configuration (scheduler.fixed_placement)"
                 + ("" if effective == placement else f"; {placement} not usable yet or for this edge"),
@@ -399,4 +416,8 @@ class SchedulerNode(Node):
             "placement_switch_backs": self.policy.switch_backs,
             "nodes_lost": self.nodes_lost,
             "placements": dict(self.placements),
+            # The DVFS level chosen for each edge's local work and its modelled energy per frame
+            # period against the top level (None while offloading). The edges report their
+            # energy at the top level: nothing here sets a CPU frequency.
+            "dvfs": dict(self.dvfs),
         }

@@ -479,3 +479,73 @@ def test_silent_scheduler_warns_only_while_frames_are_left(tmp_path: Path, caplo
         assert node.placement == "local"
         silent = [r for r in caplog.records if "scheduler silent" in r.getMessage()]
         assert [r.levelno for r in silent] == [logging.WARNING if warned else logging.DEBUG]
+
+
+class _PayloadRecorder:
+    """A Zenoh session stand-in that keeps every put's key and bytes."""
+
+    def __init__(self) -> None:
+        self.puts: list[tuple[str, bytes]] = []
+
+    def put(self, key: str, payload: bytes, **_kw: object) -> None:
+        self.puts.append((key, bytes(payload)))
+
+
+@dataclasses.dataclass
+class _Sample:
+    key_expr: str
+    data: bytes
+
+    @property
+    def payload(self) -> Any:
+        return self
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+def test_an_edge_follows_a_restarted_scheduler(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An edge takes only decisions numbered above the last it took (a late one is ignored). A
+    scheduler restarted after three hours of sending to eight edges numbers on above the old
+    one's decisions, so the edge follows it at once (it used to count from 0 again, and the
+    edges ignored it for as long as the old one had run)."""
+    import services.scheduler_service as sched_mod
+    from services.scheduler_service import SchedulerNode
+    from tests.test_scheduler import make_edge
+
+    edge = _offline_edge(tmp_path)
+
+    def scheduler(placement: str) -> tuple[SchedulerNode, _PayloadRecorder]:
+        node = SchedulerNode(Settings())
+        node.session = rec = _PayloadRecorder()
+        node.policy.update_edge(make_edge(edge.node_id, unix_s=time.time()))
+        node._publish_fixed(placement, time.time())
+        return node, rec
+
+    old, rec = scheduler("cloud")
+    old._seq += 3 * 3600 * 8 // 2  # three hours of one decision per edge every 2 s, 8 edges
+    old._publish_fixed("local", time.time() + 10.0)  # a change: sent at once
+    for key, data in rec.puts:
+        edge._on_decision(_Sample(key, data))
+    assert edge.placement == "local" and edge.decisions_received == 2
+    edge._on_decision(_Sample(*rec.puts[0]))  # a late copy of an older decision: ignored
+    assert edge.placement == "local" and edge.decisions_received == 2
+    t_restart_ns = time.time_ns() + 3 * 3600 * 10**9
+    monkeypatch.setattr(sched_mod.time, "time_ns", lambda: t_restart_ns)
+    _new, rec = scheduler("cloud")
+    edge._on_decision(_Sample(*rec.puts[0]))
+    assert edge.placement == "cloud" and edge.decisions_received == 3
+
+
+def test_the_schedulers_status_names_each_local_edges_dvfs_level() -> None:
+    from services.scheduler_service import SchedulerNode
+    from tests.test_scheduler import make_edge
+
+    node = SchedulerNode(Settings())
+    node.session = _PayloadRecorder()
+    node.policy.update_edge(make_edge("edge0", t_exec_local_s=0.04, unix_s=time.time()))
+    node._decide()
+    d = node.stats()["dvfs"]["edge0"]
+    assert node.stats()["placements"] == {"edge0": "local"}
+    assert d is not None and d["meets_deadline"] and d["saved_j_per_frame"] > 0
+    assert d["energy_j_per_frame"] == pytest.approx(d["energy_top_j_per_frame"] - d["saved_j_per_frame"])

@@ -1280,3 +1280,76 @@ def test_is_step_is_a_ratio_either_way_and_never_on_a_missing_value() -> None:
     assert is_step(3.0, 1.0, 3.0) and is_step(1.0, 3.0, 3.0)  # the boundary counts
     assert not is_step(1.0, 2.9, 3.0) and not is_step(2.9, 1.0, 3.0)
     assert not is_step(None, 1.0, 3.0) and not is_step(1.0, None, 3.0) and not is_step(0.0, 5.0, 3.0)
+
+
+def _cloud_at(capacity_fps: float, t: float, load_fps: float = 0.0) -> TargetObservation:
+    return make_target(
+        "c", "cloud", profile=EDGE_PROFILE, capacity_fps=capacity_fps, load_fps=load_fps, unix_s=t
+    )
+
+
+def test_an_offload_whose_target_is_just_short_of_capacity_is_held_within_the_band() -> None:
+    """The held placement counts as keeping up while its target has 1/(1 + h) of the rate spare:
+    the capacity constraint of the assignment must grant it that band too, else the edge leaves
+    at once, with no dwell (and flaps with the target's noisy capacity)."""
+    s = Scheduler(stale_after_s=1000, smoothing_tau_s=0.0)
+    s.update_edge(make_edge("X", t_exec_local_s=0.09, frame_bytes_offload=5000, unix_s=100.0))
+    s.update_target(_cloud_at(100.0, 100.0))
+    assert s.decide(100.0)["X"].placement == "cloud"  # 10 fps needed; local dearer
+    for t, spare in ((200.0, 9.5), (201.0, 9.5), (300.0, 8.8)):  # 9.5 within 1/1.15 of 10
+        s.update_edge(make_edge("X", t_exec_local_s=0.09, frame_bytes_offload=5000, unix_s=t))
+        s.update_target(_cloud_at(100.0, t, load_fps=100.0 - spare))
+        assert s.decide(t)["X"].placement == "cloud", (t, spare)
+    s.update_edge(make_edge("X", t_exec_local_s=0.09, frame_bytes_offload=5000, unix_s=400.0))
+    s.update_target(_cloud_at(100.0, 400.0, load_fps=100.0 - 8.0))  # past the band: it leaves
+    assert s.decide(400.0)["X"].placement == "local"
+    # Noise inside the band moves nothing: the cloud's capacity around 10.3 fps (σ 5 %).
+    rng = random.Random(1)
+    s = Scheduler(stale_after_s=5.0)
+    placements = []
+    for i in range(300):
+        s.update_edge(make_edge("X", t_exec_local_s=0.09, frame_bytes_offload=5000, unix_s=100.0 + i))
+        s.update_target(_cloud_at(10.3 * rng.lognormvariate(0, 0.05), 100.0 + i))
+        placements.append(s.decide(100.0 + i)["X"].placement)
+    assert set(placements) == {"cloud"} and s.switch_backs == 0
+
+
+def test_an_edge_kept_off_a_chain_does_not_overfill_its_old_target() -> None:
+    """X holds the cloud (10 fps spare); the solver gives it peer:Q and the cloud to Z, and Q
+    offloads to R: a chain, so X keeps its old option only if the cloud still has room, which Z
+    took. X falls back to local; no target gets more than its spare."""
+    s = Scheduler(stale_after_s=1000, smoothing_tau_s=0.0, sustain_s=0.0)
+    s.update_edge(make_edge("X", t_exec_local_s=0.2, frame_bytes_offload=5000, unix_s=100.0))
+    s.update_target(make_target("c", "cloud", capacity_fps=10.0, load_fps=0.0, unix_s=100.0))
+    assert s.decide(100.0)["X"].placement == "cloud"
+    t = 200.0
+    for eid, nbytes in (("X", 5000), ("Q", 5000), ("Z", 50000)):
+        s.update_edge(make_edge(eid, t_exec_local_s=0.2, frame_bytes_offload=nbytes, unix_s=t))
+    s.update_target(make_target("c", "cloud", capacity_fps=10.0, load_fps=0.0, unix_s=t))
+    for p in ("Q", "R"):
+        s.update_target(
+            make_target(
+                p, "peer", profile=EDGE_PROFILE, capacity_fps=10.0, load_fps=0.0, link_rate_bps=2e6, unix_s=t
+            )
+        )
+    got = {e: d.placement for e, d in s.decide(t).items()}
+    on = [e for e, p in got.items() if p == "cloud"]
+    assert len(on) <= 1, got  # 10 fps spare: room for one 10 fps edge
+    assert not any(
+        got.get(p.removeprefix("peer:"), "local") != "local" for p in got.values() if p.startswith("peer:")
+    )
+
+
+def test_the_dvfs_level_meets_a_latency_limit_tighter_than_the_frame_period() -> None:
+    """Local work's latency is its execution time: a latency limit below the frame period is
+    the deadline the level must meet (the slowest level that meets the period would break it)."""
+    choices = {}
+    for limit_s in (None, 0.06):
+        s = Scheduler(stale_after_s=1000, max_latency_s=limit_s)
+        s.update_edge(make_edge("X", t_exec_local_s=0.04, unix_s=100.0))
+        d = s.decide(100.0)["X"]
+        assert d.placement == "local" and d.dvfs is not None and d.dvfs.meets_deadline
+        choices[limit_s] = d.dvfs
+    period_s = make_edge("X").frame_period_s
+    assert choices[None].t_exec_s <= period_s and choices[None].t_exec_s > 0.06  # slower, cheaper
+    assert choices[0.06].t_exec_s <= 0.06 and choices[0.06].level_index > choices[None].level_index
