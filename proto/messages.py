@@ -407,7 +407,7 @@ class Telemetry(Message):
     frames_behind: NonNegInt
     exec_ms: dict[str, NonNegFloat]
     link_rate_bps: NonNegFloat | None = None
-    rtt_ms: NonNegFloat | None = None
+    rtt_ms: NonNegFloat | None = None  # fragment to acknowledgement, the median of the last 10
     battery_pct: Annotated[float, Field(ge=0, le=100)] | None = None
     bytes_sent: NonNegInt
     frames_done: NonNegInt
@@ -418,6 +418,7 @@ class Telemetry(Message):
     frames_left: NonNegInt | None = None  # own frames still to come (a peer's own load)
     lan_rate_bps: NonNegFloat | None = None  # measured rate to peer edges (local network)
     frame_px: Annotated[int, Field(gt=0)] | None = None  # its camera's pixels a frame (width × height)
+    router_rtt_ms: NonNegFloat | None = None  # the kernel's smoothed round trip to its router (TCP)
 
 
 class Decision(Message):

@@ -411,6 +411,61 @@ def config_cmd(
 
 
 @app.command()
+def shape(
+    services: Annotated[
+        list[str], typer.Argument(help="compose services (or container names) to shape or show")
+    ],
+    rate_bps: Annotated[
+        float | None, typer.Option(help="limit what each sends to this many bits/s (e.g. 2e6)")
+    ] = None,
+    clear: Annotated[bool, typer.Option(help="remove the limit instead")] = False,
+    latency_ms: Annotated[float, typer.Option(help="longest wait in the bucket before a drop")] = 400.0,
+    burst_bytes: Annotated[int | None, typer.Option(help="bucket size (default: 10 ms at the rate)")] = None,
+    project: Annotated[str | None, typer.Option(help="compose project, where several run")] = None,
+    dev: Annotated[str, typer.Option(help="the containers' interface")] = "eth0",
+) -> None:
+    """Emulate a slow uplink on the compose bench: the kernel's token bucket (tc tbf) on each
+    container's interface, set from this host (root) in its network namespace; applies at once,
+    mid-run. Without --rate-bps or --clear: print what is emulated (uplink and CPU limit) as JSON."""
+    from services.linkshape import (
+        LinkShapeError,
+        clear_uplink,
+        conditions,
+        find_container,
+        shape_uplink,
+        tbf_args,
+    )
+
+    if rate_bps is not None and clear:
+        _fail("give --rate-bps or --clear, not both")
+    try:
+        if rate_bps is not None:
+            tbf_args(dev, rate_bps, burst_bytes=burst_bytes, latency_ms=latency_ms)  # numbers first
+    except LinkShapeError as e:
+        _fail(str(e))
+    try:
+        import docker
+
+        client = docker.from_env(timeout=60)
+    except Exception as e:  # the SDK's DockerException, or a socket error
+        _fail(f"no Docker engine answers here: {e}")
+    out = []
+    try:
+        for service in services:
+            c = find_container(client, service, project)
+            if rate_bps is not None:
+                shape_uplink(c, rate_bps, dev=dev, burst_bytes=burst_bytes, latency_ms=latency_ms)
+            elif clear:
+                clear_uplink(c, dev=dev)
+            out.append({"service": service, **conditions(c, dev=dev)})
+    except LinkShapeError as e:
+        _fail(str(e))
+    finally:
+        client.close()
+    print(json.dumps(out, indent=2))
+
+
+@app.command()
 def report(
     run_dir: Annotated[Path, typer.Argument(help="a run directory (with report.json)")],
 ) -> None:

@@ -79,6 +79,7 @@ from services.config import Settings
 from services.offload_worker import OffloadWorkers
 from services.outbox import Outbox
 from services.runtime import BLOCK, Node, cpu_load
+from services.tcpinfo import DeliveryRate, endpoint_ports, is_loopback_endpoint
 
 # Size of the link probes an edge sends once at start (large enough to be timed).
 PROBE_BYTES = 32 * 1024
@@ -96,6 +97,10 @@ END_RESEND_S = 3.0
 # falling from 100 to 2 Mbit/s): it is reported before the next frame, not at the next periodic
 # telemetry (the scheduler takes a step of its own ``step_ratio``, 3 by default, at once).
 LINK_STEP_RATIO = 3.0
+# Without an emulated uplink, how often the kernel's delivery-rate samples of the connection to
+# the router are read (services/tcpinfo.py), and how long the start-up probe waits for one.
+KERNEL_RATE_SAMPLE_S = 0.25
+KERNEL_RATE_PROBE_WAIT_S = 1.0
 
 
 class LinkError(ValueError):
@@ -297,6 +302,17 @@ class EdgeNode(Node):
         )
         self.lan_rate_bps: float | None = None
         self._lan_samples: list[float] = []
+        # A real uplink (no emulation here): timed puts see Zenoh's queues and the socket's send
+        # buffer, not the link (a 2 Mbit/s tc limit timed as about 1 Gbit/s); the kernel's own
+        # delivery-rate samples of the connection to the router measure it instead, once it has
+        # been busy (``link_rate_source``: "puts" until then, "kernel" after). Not to a router on
+        # this host: no network to measure (processes on one host share memory for payloads).
+        ports = endpoint_ports([e for e in self.settings.zenoh.connect if not is_loopback_endpoint(e)])
+        self.link_monitor: DeliveryRate | None = (
+            DeliveryRate(ports) if self.shaper is None and ports else None
+        )
+        self.link_rate_source = "puts"
+        self.router_rtt_ms: float | None = None
         # The rates the last telemetry carried, and whether a measured one has stepped since.
         self._told_rates: tuple[float | None, float | None] = (None, None)
         self._link_stepped = False
@@ -413,7 +429,8 @@ class EdgeNode(Node):
         dt = time.perf_counter() - t0
         with self._lock:  # the forwarding thread puts too
             self.bytes_sent += len(payload)
-        if dt > 0 and len(payload) >= 8 * 1024:
+        kernel = not lan and self.link_rate_source == "kernel"
+        if dt > 0 and len(payload) >= 8 * 1024 and not kernel:
             # BLOCK returns once the bytes are handed to the link (after the token bucket's wait):
             # a measured rate from a real transfer, the median of the last few.
             rate = 8 * len(payload) / dt
@@ -437,8 +454,31 @@ class EdgeNode(Node):
         that the scheduler knows the uplink it could forward other edges' frames over.
         """
         self._put(self.keys.peer_probe(self.node_id), bytes(PROBE_BYTES))
+        if self.link_monitor is not None:  # a real uplink: the kernel's sample of the probe
+            deadline = time.monotonic() + KERNEL_RATE_PROBE_WAIT_S
+            while not self._sample_link() and time.monotonic() < deadline:
+                time.sleep(0.05)
         if self.lan_shaper is not None:
             self._put(self.keys.peer_probe(self.node_id), bytes(PROBE_BYTES), lan=True)
+
+    def _sample_link(self) -> bool:
+        """Read the kernel's delivery-rate samples of the connection to the router (no emulated
+        uplink): the uplink's rate is theirs once there is one (the largest busy sample of the
+        last few seconds; kept while the link is idle). True when a rate was read."""
+        mon = self.link_monitor
+        if mon is None:
+            return False
+        mon.sample()
+        rate = mon.rate_bps()
+        with self._lock:
+            self.router_rtt_ms = mon.rtt_ms()
+            if rate is None:
+                return False
+            self.link_rate_source = "kernel"
+            self.link_rate_bps = rate
+            if is_step(self._told_rates[0], rate, LINK_STEP_RATIO):
+                self._link_stepped = True
+        return True
 
     # -- messages in -------------------------------------------------------------------------
     def _on_ack(self, sample: zenoh.Sample) -> None:
@@ -1087,6 +1127,7 @@ class EdgeNode(Node):
             exec_ms=exec_ms,
             link_rate_bps=self.link_rate_bps,
             rtt_ms=float(np.median(self.ack_rtt_ms[-10:])) if self.ack_rtt_ms else None,
+            router_rtt_ms=self.router_rtt_ms,
             battery_pct=self.settings.edge.battery_pct,
             bytes_sent=self.bytes_sent,
             frames_done=self.frames_done,
@@ -1150,6 +1191,8 @@ class EdgeNode(Node):
         if head is not None and self.live and not self.source.repeats_on_restart:
             (next_index, after_s), head = self._continue_live(head), None
         self.every(self.settings.telemetry_interval_s, self._telemetry)
+        if self.link_monitor is not None:
+            self.every(KERNEL_RATE_SAMPLE_S, self._sample_link)
         self.every(min(0.5, self.settings.edge.ack_timeout_s / 2), self._resend_due)
         # A live source paces itself (and drops late frames); a recording is paced here.
         period = 1.0 / self.source.fps_hz if self.settings.edge.realtime and not self.live else 0.0
@@ -1330,6 +1373,8 @@ class EdgeNode(Node):
             "raw_rgbd_bytes": self.raw_rgbd_bytes,
             "offload_frame_bytes": self.offload_frame_bytes,
             "link_rate_bps": self.link_rate_bps,
+            "link_rate_source": self.link_rate_source,
+            "router_rtt_ms": self.router_rtt_ms,
             "link_rate_limit_bps": self.shaper.bucket.rate_bps if self.shaper is not None else None,
             "lan_rate_bps": self.lan_rate_bps,
             "cpu_share": self.throttle.share,

@@ -441,6 +441,8 @@ def build_report(
                 "peer_frames_served",
                 "relayed_fragments",
                 "link_rate_bps",
+                "link_rate_source",
+                "router_rtt_ms",
                 "lan_rate_bps",
                 "link_rate_limit_bps",
                 "cpu_share",

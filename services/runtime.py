@@ -172,7 +172,7 @@ class Node:
         assert self.session is not None
         self.session.put(self.keys.telemetry(self.node_id), encode(tel))
 
-    def every(self, interval_s: float, fn: Callable[[], None]) -> threading.Thread:
+    def every(self, interval_s: float, fn: Callable[[], object]) -> threading.Thread:
         """Run ``fn`` every ``interval_s`` until stop (a daemon thread)."""
 
         def loop() -> None:

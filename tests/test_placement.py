@@ -405,8 +405,9 @@ class _PutRecorder:
         self.puts.append((key, len(payload)))
 
 
-def _offline_edge(tmp_path: Path, **edge: Any) -> Any:
-    """An EdgeNode on a 2-frame scene with ``edge`` settings and a recording session."""
+def _offline_edge(tmp_path: Path, connect: list[str] | None = None, **edge: Any) -> Any:
+    """An EdgeNode on a 2-frame scene with ``edge`` settings and a recording session
+    (``connect``: the Zenoh endpoints it would have connected to)."""
     from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
     from edge_node.sources.tum import write_tum_folder
     from services.edge import EdgeNode
@@ -418,6 +419,7 @@ def _offline_edge(tmp_path: Path, **edge: Any) -> Any:
     s.edge.spill_dir = tmp_path / "spill"
     for k, v in edge.items():
         setattr(s.edge, k, v)
+    s.zenoh.connect = connect or []
     node = EdgeNode(s)
     node.session = _PutRecorder()
     return node
@@ -459,6 +461,67 @@ def test_a_stepped_link_rate_is_reported_before_the_next_frame(tmp_path: Path) -
     assert node._link_stepped
     node._telemetry()
     assert not node._link_stepped and node._told_rates[0] == node.link_rate_bps
+
+
+class _KernelRate:
+    """The kernel's delivery-rate monitor (services/tcpinfo.DeliveryRate) with set readings."""
+
+    def __init__(self, rate_bps: float | None, rtt_ms: float | None = 3.0) -> None:
+        self.rate, self.rtt, self.samples = rate_bps, rtt_ms, 0
+
+    def sample(self) -> None:
+        self.samples += 1
+
+    def rate_bps(self) -> float | None:
+        return self.rate
+
+    def rtt_ms(self) -> float | None:
+        return self.rtt
+
+
+def test_an_edge_without_an_emulated_uplink_reports_the_kernels_rate(tmp_path: Path) -> None:
+    """Behind a real (or tc-shaped) uplink, timed puts measure Zenoh's queues: the edge reports
+    the kernel's delivery rate of its connection to the router once there is one (from the
+    start-up probe on), keeps it while the link is idle, flags a step, and sends the round trip
+    to the router in its telemetry. With the emulated token bucket the puts are timed as before."""
+    from services.edge import PROBE_BYTES
+    from services.tcpinfo import DeliveryRate
+
+    node = _offline_edge(tmp_path, connect=["tcp/router-edge:7447"])
+    assert isinstance(node.link_monitor, DeliveryRate) and node.link_monitor.remote_ports == {7447}
+    assert _offline_edge(tmp_path / "a", connect=["tcp/r:7447"], link_rate_limit_bps=2e6).link_monitor is None
+    assert _offline_edge(tmp_path / "b").link_monitor is None  # nothing to connect to
+    assert _offline_edge(tmp_path / "c", connect=["tcp/127.0.0.1:7447"]).link_monitor is None
+
+    node.link_monitor = mon = _KernelRate(None)
+    node._probe_links()  # no busy sample within the wait: the timed probe stands
+    assert mon.samples > 1 and node.link_rate_source == "puts" and node.link_rate_bps > 100e6
+    mon.rate = 4e6
+    node._probe_links()
+    assert node.link_rate_source == "kernel" and node.link_rate_bps == 4e6
+    node._put(node.keys.peer_probe(node.node_id), bytes(PROBE_BYTES))  # timed: not taken
+    assert node.link_rate_bps == 4e6
+    mon.rate = None  # idle link: the last measurement is kept
+    assert not node._sample_link() and node.link_rate_bps == 4e6
+    node._telemetry()
+    assert node._told_rates[0] == 4e6
+    mon.rate = 4e6 / 50  # a drop: reported before the next frame
+    assert node._sample_link() and node._link_stepped
+    st = node.stats()
+    assert (st["link_rate_bps"], st["link_rate_source"], st["router_rtt_ms"]) == (8e4, "kernel", 3.0)
+
+
+def test_the_telemetry_carries_the_round_trip_to_the_router(tmp_path: Path) -> None:
+    from proto import Telemetry, decode, encode
+
+    node = _offline_edge(tmp_path, connect=["tcp/router-edge:7447"])
+    node.link_monitor = _KernelRate(4e6, rtt_ms=120.0)
+    sent: list[Telemetry] = []
+    node.publish_telemetry = sent.append
+    node._sample_link()
+    node._telemetry()
+    assert sent[-1].router_rtt_ms == 120.0 and sent[-1].link_rate_bps == 4e6
+    assert decode(encode(sent[-1]), Telemetry).router_rtt_ms == 120.0
 
 
 def test_silent_scheduler_warns_only_while_frames_are_left(tmp_path: Path, caplog: Any) -> None:

@@ -21,7 +21,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPOSE_FILE = ROOT / "docker-compose.yml"
-TOOLS = (("dockerd", "docker.io"), ("docker-compose", "docker-compose"), ("debootstrap", "debootstrap"))
+TOOLS = (
+    ("dockerd", "docker.io"),
+    ("docker-compose", "docker-compose"),
+    ("debootstrap", "debootstrap"),
+    ("tc", "iproute2"),  # the emulated uplinks (services/linkshape.py)
+)
 # Knobs of docker-compose.yml and the services' own settings: a developer's shell must not
 # change what the bench runs.
 _STRIPPED_ENV_PREFIXES = ("EDGERECON_", "COMPOSE_", "DOCKER_HOST", "DOCKER_CONTEXT")

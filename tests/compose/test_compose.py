@@ -9,12 +9,17 @@ store, and the final mesh scored against the scene's ground-truth mesh.
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
-from compose_bench import Bench
+from compose_bench import ROOT, Bench
+
+from services.linkshape import clear_uplink, conditions
 
 pytestmark = pytest.mark.compose
 
@@ -81,6 +86,79 @@ def test_nodes_visible_through_zenoh_cli(bench: Bench) -> None:
         assert any(f'"edgerecon/v1/{SITE}/alive/{node_id}"' in line for line in alive), (node_id, out)
         assert f"status edgerecon/v1/{SITE}/status/{node_id}" in out.splitlines(), (node_id, out)
     assert any(line.startswith("any edgerecon/") for line in out.splitlines()), out
+
+
+SINK = """
+import socket, sys
+srv = socket.create_server(("0.0.0.0", int(sys.argv[1])))
+while True:
+    c, _ = srv.accept()
+    while c.recv(1 << 16):
+        pass
+    c.sendall(b"k")
+    c.close()
+"""
+SEND = """
+import socket, sys, time
+n, host, port = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+for _ in range(50):
+    try:
+        s = socket.create_connection((host, port), timeout=30); break
+    except OSError:
+        time.sleep(0.2)
+t0 = time.perf_counter(); s.sendall(bytes(n)); s.shutdown(socket.SHUT_WR); s.recv(1)
+print(8 * n / (time.perf_counter() - t0))
+"""
+SINK_PORT = 18099
+
+
+def _send_rate_bps(bench: Bench, service: str, to: str, nbytes: int) -> float:
+    rc, out = bench.container(service).exec_run(
+        ["python", "-c", SEND, str(nbytes), to, str(SINK_PORT)], demux=False
+    )
+    text = out.decode(errors="replace").strip()
+    assert rc == 0, f"timed send from {service}: {text}"
+    return float(text.splitlines()[-1])
+
+
+def test_an_edges_uplink_shaped_with_tc_holds_its_transfers_to_the_rate(bench: Bench) -> None:
+    """`edgerecon shape edge0 --rate-bps 8e6`: the kernel's token bucket on edge0's interface
+    (set from the host in its network namespace) holds a 2 MB transfer from edge0 to its router
+    to that rate, leaves edge1 alone, and is named with edge0's CPU limit; cleared, the link is
+    fast again. The edge's Zenoh traffic crosses that interface (containers share no memory for
+    Zenoh's shared-memory transport to take it past), and its own measured uplink is printed."""
+    edge0 = bench.container("edge0")
+    st = bench.status("edge0")
+    rc, out = edge0.exec_run(["cat", "/sys/class/net/eth0/statistics/tx_bytes"])
+    assert rc == 0 and st is not None, out
+    assert int(out) >= st["stats"]["bytes_sent"] > 0, (int(out), st["stats"]["bytes_sent"])
+    bench.container("router-edge").exec_run(["python", "-c", SINK, str(SINK_PORT)], detach=True)
+    base = _send_rate_bps(bench, "edge0", "router-edge", 2_000_000)
+    cli = [sys.executable, "-m", "services.cli", "shape", "edge0", "--project", bench.project]
+    res = subprocess.run(
+        [*cli, "--rate-bps", "8e6"], capture_output=True, text=True, timeout=60, cwd=ROOT, check=False
+    )
+    assert res.returncode == 0, res.stdout + res.stderr
+    shown = json.loads(res.stdout)
+    assert shown[0]["cpus"] == 1.0 and shown[0]["uplink"]["rate_bps"] == 8e6, shown
+    try:
+        shaped = _send_rate_bps(bench, "edge0", "router-edge", 2_000_000)
+        other = _send_rate_bps(bench, "edge1", "router-edge", 2_000_000)
+        q = conditions(edge0)["uplink"]
+        st = bench.status("edge0")
+        own = {k: (st or {}).get("stats", {}).get(k) for k in ("link_rate_bps", "link_rate_source")}
+        print(
+            f"edge0 uplink: {base / 1e6:.0f} Mbit/s, shaped to 8 Mbit/s {shaped / 1e6:.2f} Mbit/s "
+            f"(edge1 {other / 1e6:.0f} Mbit/s); the bucket passed {q['bytes_sent']} bytes, "
+            f"dropped {q['drops']} packets; edge0's own last measurement of its uplink: {own}"
+        )
+        assert 0.7 * 8e6 < shaped < 1.2 * 8e6, shaped
+        assert base > 5 * 8e6 and other > 5 * 8e6, (base, other)
+        assert q["bytes_sent"] >= 2_000_000, q
+    finally:
+        assert clear_uplink(edge0)
+    assert conditions(edge0)["uplink"] is None
+    assert _send_rate_bps(bench, "edge0", "router-edge", 2_000_000) > 5 * 8e6
 
 
 def test_edge_restart_loses_no_acknowledged_fragment(bench: Bench) -> None:
