@@ -74,6 +74,7 @@ __all__ = [
     "options_for",
     "parse_placement",
     "placement_for",
+    "rate_window",
 ]
 
 LOCAL = "local"
@@ -98,6 +99,25 @@ def is_step(old: float | None, new: float | None, ratio: float) -> bool:
         return False
     r = new / old
     return r >= ratio or r <= 1.0 / ratio
+
+
+def rate_window(samples: list[float], told: float | None, ratio: float, *, run: int = 2) -> list[float]:
+    """The measured-rate samples (oldest first) to take the median of, after a new one.
+
+    Where the last ``run`` samples all step from ``told`` (the rate last reported) the same way,
+    the link changed before them (a drop from 100 to 2 Mbit/s): the older samples measured the
+    link as it was, so only those ``run`` are kept and the estimate follows the change at the
+    ``run``-th slow transfer, not when slow ones are the median of the whole window. One sample
+    alone (a put delayed by a pause) does not move it, and a window of unchanged samples is
+    returned as it is."""
+    if run < 1:
+        raise PolicyError(f"run must be >= 1, got {run!r}")
+    recent = samples[-run:]
+    if len(recent) < run or told is None or told <= 0:
+        return samples
+    down = all(is_step(told, r, ratio) and r < told for r in recent)
+    up = all(is_step(told, r, ratio) and r > told for r in recent)
+    return list(recent) if (down or up) else samples
 
 
 def _finite(name: str, value: float, *, minimum: float = 0.0, strict: bool = False) -> None:

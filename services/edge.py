@@ -73,7 +73,7 @@ from proto import (
 )
 from proto.keys import node_id_from_key
 from proto.sealing import load_key, open_sealed, seal
-from scheduler.policy import is_step
+from scheduler.policy import is_step, rate_window
 from scheduler.profiles import load_profile
 from services.config import Settings
 from services.offload_worker import OffloadWorkers
@@ -97,6 +97,10 @@ END_RESEND_S = 3.0
 # falling from 100 to 2 Mbit/s): it is reported before the next frame, not at the next periodic
 # telemetry (the scheduler takes a step of its own ``step_ratio``, 3 by default, at once).
 LINK_STEP_RATIO = 3.0
+# Timed transfers in a row that step from the reported rate before the estimate drops the older
+# ones (scheduler.policy.rate_window): 2, so that one delayed put is not a step; the median of
+# the last 5 alone would take 3.
+LINK_STEP_SAMPLES = 2
 # Without an emulated uplink, how often the kernel's delivery-rate samples of the connection to
 # the router are read (services/tcpinfo.py), and how long the start-up probe waits for one.
 KERNEL_RATE_SAMPLE_S = 0.25
@@ -433,15 +437,21 @@ class EdgeNode(Node):
         if dt > 0 and len(payload) >= 8 * 1024 and not kernel:
             # BLOCK returns once the bytes are handed to the link (after the token bucket's wait):
             # a measured rate from a real transfer, the median of the last few.
+            # After a step (LINK_STEP_SAMPLES in a row off the reported rate) only those count.
             rate = 8 * len(payload) / dt
             with self._lock:
+                told = self._told_rates[1 if lan else 0]
                 if lan:
-                    self._lan_samples = [*self._lan_samples[-4:], rate]
+                    self._lan_samples = rate_window(
+                        [*self._lan_samples[-4:], rate], told, LINK_STEP_RATIO, run=LINK_STEP_SAMPLES
+                    )
                     self.lan_rate_bps = est = float(np.median(self._lan_samples))
                 else:
-                    self._rate_samples = [*self._rate_samples[-4:], rate]
+                    self._rate_samples = rate_window(
+                        [*self._rate_samples[-4:], rate], told, LINK_STEP_RATIO, run=LINK_STEP_SAMPLES
+                    )
                     self.link_rate_bps = est = float(np.median(self._rate_samples))
-                if is_step(self._told_rates[1 if lan else 0], est, LINK_STEP_RATIO):
+                if is_step(told, est, LINK_STEP_RATIO):
                     self._link_stepped = True
         return dt
 

@@ -463,6 +463,27 @@ def test_a_stepped_link_rate_is_reported_before_the_next_frame(tmp_path: Path) -
     assert not node._link_stepped and node._told_rates[0] == node.link_rate_bps
 
 
+def test_a_link_drop_is_reported_at_the_second_slow_transfer(tmp_path: Path) -> None:
+    """After a 100 -> 2 Mbit/s drop the median of the last five timed puts would still be fast
+    after two slow ones: two in a row 3x or more off the reported rate replace the window, so
+    the edge reports the new rate after its second slow transfer, and not after its first."""
+    from services.edge import PROBE_BYTES
+
+    node = _offline_edge(tmp_path, link_rate_limit_bps=100e6)
+    key = node.keys.peer_probe(node.node_id)
+    for _ in range(5):
+        node._put(key, bytes(PROBE_BYTES))
+    node._telemetry()
+    fast = node._told_rates[0]
+    assert fast is not None and fast > 30e6
+    node.shaper.schedule = [(0.0, 2e6)]  # the link drops now
+    node._put(key, bytes(PROBE_BYTES))
+    assert not node._link_stepped and node.link_rate_bps == pytest.approx(fast, rel=0.5)
+    node._put(key, bytes(PROBE_BYTES))
+    assert node._link_stepped
+    assert node.link_rate_bps is not None and 0.7 * 2e6 < node.link_rate_bps < 1.3 * 2e6
+
+
 class _KernelRate:
     """The kernel's delivery-rate monitor (services/tcpinfo.DeliveryRate) with set readings."""
 

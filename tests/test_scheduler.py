@@ -1362,3 +1362,25 @@ def test_the_dvfs_level_meets_a_latency_limit_tighter_than_the_frame_period() ->
     period_s = make_edge("X").frame_period_s
     assert choices[None].t_exec_s <= period_s and choices[None].t_exec_s > 0.06  # slower, cheaper
     assert choices[0.06].t_exec_s <= 0.06 and choices[0.06].level_index > choices[None].level_index
+
+
+def test_rate_window_follows_a_step_at_its_second_sample_and_not_at_one_outlier() -> None:
+    from scheduler.policy import PolicyError, rate_window
+
+    fast = [100e6, 98e6, 101e6, 99e6]
+    # One slow put (a pause) among fast ones: the window is kept, the median stays fast.
+    assert rate_window([*fast, 2e6], 100e6, 3.0) == [*fast, 2e6]
+    # Two in a row 3x or more below the reported rate: only they count.
+    assert rate_window([*fast[1:], 2e6, 2.1e6], 100e6, 3.0) == [2e6, 2.1e6]
+    # ... and the same upwards (the link came back).
+    assert rate_window([2e6, 2e6, 2e6, 90e6, 95e6], 2e6, 3.0) == [90e6, 95e6]
+    # Two off in opposite directions are not one step.
+    assert rate_window([*fast[:3], 2e6, 400e6], 100e6, 3.0) == [*fast[:3], 2e6, 400e6]
+    # Within the ratio: noise, kept.
+    assert rate_window([*fast, 40e6, 40e6], 100e6, 3.0) == [*fast, 40e6, 40e6]
+    # Nothing reported yet, or too few samples: unchanged.
+    assert rate_window([2e6, 2e6], None, 3.0) == [2e6, 2e6]
+    assert rate_window([2e6], 100e6, 3.0) == [2e6]
+    assert rate_window([90e6, 2e6], 100e6, 3.0, run=1) == [2e6]
+    with pytest.raises(PolicyError):
+        rate_window([1.0], 1.0, 3.0, run=0)
