@@ -474,12 +474,15 @@ class EdgeNode(Node):
     def _sample_link(self) -> bool:
         """Read the kernel's delivery-rate samples of the connection to the router (no emulated
         uplink): the uplink's rate is theirs once there is one (the largest busy sample of the
-        last few seconds; kept while the link is idle). True when a rate was read."""
+        last few seconds, or of the last two after a step; kept while the link is idle). True
+        when a rate was read."""
         mon = self.link_monitor
         if mon is None:
             return False
         mon.sample()
-        rate = mon.rate_bps()
+        with self._lock:
+            told = self._told_rates[0]
+        rate = mon.rate_bps(told, LINK_STEP_RATIO, run=LINK_STEP_SAMPLES)
         with self._lock:
             self.router_rtt_ms = mon.rtt_ms()
             if rate is None:

@@ -26,6 +26,8 @@ from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
+from scheduler.policy import rate_window
+
 __all__ = [
     "DeliveryRate",
     "TcpInfo",
@@ -198,8 +200,12 @@ class DeliveryRate:
         while self._busy and now - self._busy[0][0] > self.window_s:
             self._busy.popleft()
 
-    def rate_bps(self) -> float | None:
-        return max((r for _, r in self._busy), default=None)
+    def rate_bps(self, told_bps: float | None = None, step_ratio: float = 3.0, run: int = 2) -> float | None:
+        """The largest busy sample of the window; where the last ``run`` samples all step from
+        ``told_bps`` (the rate last reported) the same way, the largest of those only: a link
+        that dropped is reported at its second slow sample, not when the fast ones age out."""
+        rates = rate_window([r for _, r in self._busy], told_bps, step_ratio, run=run)
+        return max(rates, default=None)
 
     def rtt_ms(self) -> float | None:
         return self._rtt_ms

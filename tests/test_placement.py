@@ -489,11 +489,13 @@ class _KernelRate:
 
     def __init__(self, rate_bps: float | None, rtt_ms: float | None = 3.0) -> None:
         self.rate, self.rtt, self.samples = rate_bps, rtt_ms, 0
+        self.told: float | None = None
 
     def sample(self) -> None:
         self.samples += 1
 
-    def rate_bps(self) -> float | None:
+    def rate_bps(self, told_bps: float | None = None, step_ratio: float = 3.0, run: int = 2) -> float | None:
+        self.told = told_bps
         return self.rate
 
     def rtt_ms(self) -> float | None:
@@ -528,6 +530,7 @@ def test_an_edge_without_an_emulated_uplink_reports_the_kernels_rate(tmp_path: P
     assert node._told_rates[0] == 4e6
     mon.rate = 4e6 / 50  # a drop: reported before the next frame
     assert node._sample_link() and node._link_stepped
+    assert mon.told == 4e6  # the monitor is told the reported rate, to see a step in its window
     st = node.stats()
     assert (st["link_rate_bps"], st["link_rate_source"], st["router_rtt_ms"]) == (8e4, "kernel", 3.0)
 

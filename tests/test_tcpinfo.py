@@ -120,6 +120,22 @@ def test_delivery_rate_is_the_largest_fresh_busy_sample_of_its_window(
     assert mon.rate_bps() is None
 
 
+def test_delivery_rate_follows_a_drop_at_its_second_slow_sample(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The window's largest sample would report a dropped link's old rate until it aged out:
+    told the rate last reported, two slow samples in a row are the rate; one is not."""
+    r = _Readings(monkeypatch)
+    mon = DeliveryRate({7447}, window_s=3.0)
+    r.next = [(1000 * (i + 1), 100e6, False) for i in range(4)] + [(5000, 2e6, False)]
+    for t in (0.0, 0.25, 0.5, 0.75, 1.0):
+        mon.sample(t)
+    assert mon.rate_bps() == 100e6 and mon.rate_bps(100e6) == 100e6  # one slow sample
+    r.next = [(6000, 2.2e6, False)]
+    mon.sample(1.25)
+    assert mon.rate_bps() == 100e6  # without the reported rate: the window's largest
+    assert mon.rate_bps(100e6) == 2.2e6
+    assert mon.rate_bps(2e6) == 100e6  # told the slow rate: the fast samples are no step down
+
+
 @linux
 def test_a_loopback_connection_is_found_by_its_remote_port_and_read() -> None:
     srv = socket.create_server(("127.0.0.1", 0))
