@@ -50,6 +50,15 @@ BENCH_FRAME_PX = 320 * 240
 FRAME_PX_EXPONENT = 0.45
 
 
+def _round_trip_s(tel: Telemetry) -> float:
+    """An offload's round trip: the kernel's to the edge's router where it has one (a real or
+    tc-shaped uplink), else the time from a fragment's put to its acknowledgement (which also
+    holds the fragment's transfer and the cloud's store), else 0."""
+    if tel.router_rtt_ms is not None:
+        return tel.router_rtt_ms / 1e3
+    return (tel.rtt_ms or 0.0) / 1e3
+
+
 def _prior_frame_s(prof: DeviceProfile, frame_px: int | None = None) -> float:
     """Per-frame time of a node that has measured nothing yet, for frames of ``frame_px`` pixels
     (unknown: 320x240): the bench host's, scaled by the profile's relative speed but never faster
@@ -201,7 +210,7 @@ class SchedulerNode(Node):
             frame_bytes_offload=frame_bytes,
             fragment_bytes_per_frame=frag_bpf,
             link_rate_bps=tel.link_rate_bps or DEFAULT_LINK_BPS,
-            rtt_s=(tel.rtt_ms or 0.0) / 1e3,
+            rtt_s=_round_trip_s(tel),
             battery_pct=tel.battery_pct,
             unix_s=tel.unix_s,
             t_encode_s=tel.exec_ms.get("encode", 0.0) / 1e3,

@@ -12,6 +12,7 @@ import random
 import shutil
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 
@@ -43,6 +44,9 @@ from scheduler import (
     parse_placement,
     transfer_time_s,
 )
+
+if TYPE_CHECKING:
+    from proto import Telemetry
 
 SHIPPED = ["bench-host", "cloud-gpu-server", "jetson-orin-nano", "laptop-cpu", "raspberry-pi-5"]
 
@@ -1184,28 +1188,14 @@ def test_a_camera_edge_offers_as_a_peer_only_what_its_own_camera_leaves() -> Non
     """A peer that serves fuses its own frames itself, so its own camera's rate is counted
     against its capacity whatever its placement now (offloading too), and a live camera's
     always; an idle peer (no frames left) offers all of it."""
-    from proto import Telemetry
     from scheduler.profiles import load_profile
     from services.scheduler_service import SchedulerNode
 
     prof = load_profile("laptop-cpu")
 
     def tel(placement: str, frames_left: int | None, frame_ms: float) -> Telemetry:
-        return Telemetry(
-            node_id="e1",
-            role="edge",
-            profile="laptop-cpu",
-            unix_s=100.0,
-            cpu_load=0.5,
-            queue_depth=0,
-            frames_behind=0,
-            exec_ms={"frame": frame_ms},
-            link_rate_bps=10e6,
-            bytes_sent=0,
-            frames_done=2,
-            fps_target=30.0,
-            frames_left=frames_left,
-            placement=placement,
+        return _edge_telemetry(
+            exec_ms={"frame": frame_ms}, fps_target=30.0, frames_left=frames_left, placement=placement
         )
 
     slow = SchedulerNode._peer_obs(tel("cloud", 100, 244.0), prof)  # offloads: cannot keep up
@@ -1384,3 +1374,40 @@ def test_rate_window_follows_a_step_at_its_second_sample_and_not_at_one_outlier(
     assert rate_window([90e6, 2e6], 100e6, 3.0, run=1) == [2e6]
     with pytest.raises(PolicyError):
         rate_window([1.0], 1.0, 3.0, run=0)
+
+
+def test_an_offloads_round_trip_is_the_router_rtt_where_the_edge_measured_one() -> None:
+    """The kernel's round trip to the router is the network's; the fragment-to-ack time also
+    holds the fragment's own transfer and the cloud's store, so it is only the fallback."""
+    from scheduler.profiles import load_profile
+    from services.scheduler_service import SchedulerNode
+
+    def tel(**kw: object) -> Telemetry:
+        return _edge_telemetry(node_id="edge0", profile="raspberry-pi-5", exec_ms={}, **kw)
+
+    prof = load_profile("raspberry-pi-5")
+    assert SchedulerNode._edge_obs(tel(rtt_ms=900.0, router_rtt_ms=12.0), prof).rtt_s == pytest.approx(0.012)
+    assert SchedulerNode._edge_obs(tel(rtt_ms=900.0), prof).rtt_s == pytest.approx(0.9)
+    assert SchedulerNode._edge_obs(tel(router_rtt_ms=0.0, rtt_ms=900.0), prof).rtt_s == 0.0
+    assert SchedulerNode._edge_obs(tel(), prof).rtt_s == 0.0
+
+
+def _edge_telemetry(**kw: object) -> Telemetry:
+    """An edge's telemetry with plain defaults (``kw`` overrides any of them)."""
+    from proto import Telemetry
+
+    fields: dict[str, object] = {
+        "node_id": "e1",
+        "role": "edge",
+        "profile": "laptop-cpu",
+        "unix_s": 100.0,
+        "cpu_load": 0.5,
+        "queue_depth": 0,
+        "frames_behind": 0,
+        "exec_ms": {"frame": 40.0},
+        "link_rate_bps": 10e6,
+        "bytes_sent": 0,
+        "frames_done": 2,
+        **kw,
+    }
+    return Telemetry(**fields)  # type: ignore[arg-type]
