@@ -596,7 +596,48 @@ def _regret(cands: Sequence[_Candidate], width: int) -> Key:
     return _sub(cands[1][0], cands[0][0])
 
 
-def _solve_exact(cands: Sequence[Sequence[_Candidate]], spare: Mapping[str, float]) -> list[int]:
+@dataclass(frozen=True)
+class _Roles:
+    """Who is who, for the rule that no edge both offloads and serves as a peer (no chains or
+    cycles of offloads): each edge's id, and for each edge the peer each of its ``peer:<id>``
+    options (by option index) would have fuse its frames."""
+
+    edge_ids: Sequence[str]
+    peer_of: Sequence[Mapping[int, str]]
+
+    def allows(
+        self, i: int, option_index: int, target_id: str | None, off: Mapping[str, int], srv: Mapping[str, int]
+    ) -> bool:
+        """Edge ``i`` may take the option, given the edges offloading (``off``) and serving (``srv``)."""
+        if target_id is None:
+            return True  # local
+        if srv.get(self.edge_ids[i], 0):
+            return False  # a serving peer fuses its own frames itself
+        peer = self.peer_of[i].get(option_index)
+        return peer is None or not off.get(peer, 0)  # nor hands them to an edge that offloads
+
+    def take(
+        self,
+        i: int,
+        option_index: int,
+        target_id: str | None,
+        off: dict[str, int],
+        srv: dict[str, int],
+        step: int,
+    ) -> None:
+        """Count the option in (``step`` 1) or out again (``step`` -1)."""
+        if target_id is None:
+            return
+        eid = self.edge_ids[i]
+        off[eid] = off.get(eid, 0) + step
+        peer = self.peer_of[i].get(option_index)
+        if peer is not None:
+            srv[peer] = srv.get(peer, 0) + step
+
+
+def _solve_exact(
+    cands: Sequence[Sequence[_Candidate]], spare: Mapping[str, float], roles: _Roles | None = None
+) -> list[int]:
     """Branch and bound over all combinations: exact, with the sum of per-edge minima as bound."""
     n = len(cands)
     width = len(cands[0][0][0])
@@ -607,6 +648,8 @@ def _solve_exact(cands: Sequence[Sequence[_Candidate]], spare: Mapping[str, floa
     for pos in range(n - 1, -1, -1):
         suffix[pos] = _add(suffix[pos + 1], cands[order[pos]][0][0])
     used: dict[str, float] = {}
+    off: dict[str, int] = {}
+    srv: dict[str, int] = {}
     choice = [0] * n
     best_total: Key | None = None
     best_choice: list[int] = []
@@ -624,29 +667,43 @@ def _solve_exact(cands: Sequence[Sequence[_Candidate]], spare: Mapping[str, floa
                 break  # candidates are sorted by key: the rest are no better
             if not _fits(used, spare, target_id, demand):
                 continue
+            if roles is not None and not roles.allows(i, option_index, target_id, off, srv):
+                continue
             if target_id is not None:
                 used[target_id] = used.get(target_id, 0.0) + demand
+            if roles is not None:
+                roles.take(i, option_index, target_id, off, srv, 1)
             choice[i] = option_index
             dfs(pos + 1, total)
             if target_id is not None:
                 used[target_id] -= demand
+            if roles is not None:
+                roles.take(i, option_index, target_id, off, srv, -1)
 
     dfs(0, zero)
     # Local never uses capacity, so the all-local leaf is always reachable.
     return best_choice
 
 
-def _solve_greedy(cands: Sequence[Sequence[_Candidate]], spare: Mapping[str, float]) -> list[int]:
+def _solve_greedy(
+    cands: Sequence[Sequence[_Candidate]], spare: Mapping[str, float], roles: _Roles | None = None
+) -> list[int]:
     """Greedy by regret: repeatedly settle the edge that would lose most by not getting its best."""
     n = len(cands)
     width = len(cands[0][0][0])
     used: dict[str, float] = {}
+    off: dict[str, int] = {}
+    srv: dict[str, int] = {}
     choice = [0] * n
     remaining = list(range(n))
     while remaining:
         pick_pos, pick_cand, pick_regret = 0, None, None
         for pos, i in enumerate(remaining):
-            fitting = [c for c in cands[i] if _fits(used, spare, c[1], c[3])]
+            fitting = [
+                c
+                for c in cands[i]
+                if _fits(used, spare, c[1], c[3]) and (roles is None or roles.allows(i, c[2], c[1], off, srv))
+            ]
             regret = _regret(fitting, width)
             if pick_regret is None or regret > pick_regret:
                 pick_pos, pick_cand, pick_regret = pos, fitting[0], regret
@@ -655,6 +712,8 @@ def _solve_greedy(cands: Sequence[Sequence[_Candidate]], spare: Mapping[str, flo
         _, target_id, option_index, demand = pick_cand
         if target_id is not None:
             used[target_id] = used.get(target_id, 0.0) + demand
+        if roles is not None:
+            roles.take(i, option_index, target_id, off, srv, 1)
         choice[i] = option_index
     return choice
 
@@ -665,14 +724,15 @@ def _solve(
     *,
     exact_max_edges: int,
     exact_max_combinations: int,
+    roles: _Roles | None = None,
 ) -> list[int]:
     if not cands:
         return []
     cands = [sorted(c, key=lambda cand: (cand[0], cand[2])) for c in cands]
     combinations = math.prod(len(c) for c in cands)
     if len(cands) <= exact_max_edges and combinations <= exact_max_combinations:
-        return _solve_exact(cands, spare)
-    return _solve_greedy(cands, spare)
+        return _solve_exact(cands, spare, roles)
+    return _solve_greedy(cands, spare, roles)
 
 
 def _candidates(options: Sequence[OptionCost], keys: Sequence[Key], fps: float) -> list[_Candidate]:
@@ -762,9 +822,11 @@ def assign(
     """Choose one placement per edge, minimising Σ C subject to target capacity.
 
     Objective, lexicographic: first the number of edges left infeasible (an infeasible ``local``
-    fallback is allowed but counted), then Σ C. Constraint: for each target, the assigned edges'
-    ``fps_target`` sum to at most ``capacity_fps − load_fps``. Offload options infeasible on
-    their own are never chosen. Exact (branch and bound over the product of options) for at most
+    fallback is allowed but counted), then Σ C. Constraints: for each target, the assigned edges'
+    ``fps_target`` sum to at most ``capacity_fps − load_fps``; no chains or cycles of offloads
+    (an edge that is also a peer target either fuses another edge's frames or offloads its own,
+    never both, the rule :class:`Scheduler` keeps too). Offload options infeasible on their own
+    are never chosen. Exact (branch and bound over the product of options) for at most
     ``exact_max_edges`` edges and ``exact_max_combinations`` combinations; greedy by regret beyond.
     """
     weights = weights or Weights()
@@ -780,11 +842,23 @@ def assign(
         for e, opts in zip(edges, options, strict=True)
     ]
     spare = {t.target_id: t.spare_fps for t in targets}
+    roles = _Roles(
+        ids,
+        [
+            {
+                j: o.target_id
+                for j, o in enumerate(opts)
+                if o.placement.startswith(PEER_PREFIX) and o.target_id
+            }
+            for opts in options
+        ],
+    )
     chosen = _solve(
         cands,
         spare,
         exact_max_edges=exact_max_edges,
         exact_max_combinations=exact_max_combinations,
+        roles=roles,
     )
     return {e.edge_id: opts[j] for e, opts, j in zip(edges, options, chosen, strict=True)}
 

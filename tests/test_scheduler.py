@@ -19,6 +19,7 @@ import pytest
 from scheduler import (
     CLOUD,
     LOCAL,
+    PEER_PREFIX,
     CostModelError,
     DeviceProfile,
     DvfsLevel,
@@ -617,8 +618,9 @@ def random_case(rng: random.Random, n_edges: int, n_peers: int):
     return edges, targets
 
 
-def brute_force(edges, targets, weights):
-    """Every combination of (local or feasible offload); lexicographic (n infeasible, Σ cost)."""
+def brute_force(edges, targets, weights, allowed=None):
+    """Every combination of (local or feasible offload) that ``allowed(edges, combo)`` (if
+    given) accepts; lexicographic (n infeasible, Σ cost)."""
     spare = {t.target_id: t.spare_fps for t in targets}
     per_edge = [
         [o for i, o in enumerate(options_for(e, targets, weights)) if i == 0 or o.feasible] for e in edges
@@ -630,6 +632,8 @@ def brute_force(edges, targets, weights):
             if option.target_id is not None:
                 used[option.target_id] = used.get(option.target_id, 0.0) + edge.fps_target
         if any(used[t] > spare[t] + 1e-9 for t in used):
+            continue
+        if allowed is not None and not allowed(edges, combo):
             continue
         key = (sum(not o.feasible for o in combo), sum(o.cost for o in combo))
         if best is None or key < best:
@@ -732,6 +736,63 @@ def test_greedy_settles_the_most_regretful_edge_first() -> None:
     for exact_max_edges in (0, 8):
         result = assign([a, b], [cloud], exact_max_edges=exact_max_edges)
         assert (result["a"].placement, result["b"].placement) == (LOCAL, CLOUD)
+
+
+def no_chains(edges, combo) -> bool:
+    """No edge both offloads its frames and fuses another edge's (the edge ids of the peers)."""
+    offloading = {e.edge_id for e, o in zip(edges, combo, strict=True) if o.target_id is not None}
+    serving = {o.target_id for o in combo if o.placement.startswith(PEER_PREFIX)}
+    return not offloading & serving
+
+
+def test_assign_makes_no_offload_cycle_between_two_edges_that_are_each_others_peer() -> None:
+    # Two slow edges (90 ms of a 100 ms frame period locally), each the other's peer with room
+    # to spare and a fast local network: on their own both would hand their frames to the
+    # other (a cycle: each fuses the other's frames instead of its own). One of them offloads,
+    # the other fuses its own frames and the first one's.
+    a = make_edge("a", t_exec_local_s=0.09)
+    b = make_edge("b", t_exec_local_s=0.09)
+    peers = [
+        make_target(x, "peer", profile=EDGE_PROFILE, load_fps=0.0, t_exec_s_per_frame=0.03) for x in "ab"
+    ]
+    for edge, peer in ((a, peers[1]), (b, peers[0])):
+        alone = assign([edge], peers)[edge.edge_id]
+        assert alone.placement == f"{PEER_PREFIX}{peer.target_id}"
+    for exact_max_edges in (0, 8):
+        result = assign([a, b], peers, exact_max_edges=exact_max_edges)
+        assert sorted(o.placement for o in result.values()) in (
+            [LOCAL, f"{PEER_PREFIX}a"],
+            [LOCAL, f"{PEER_PREFIX}b"],
+        ), result
+        assert no_chains([a, b], [result["a"], result["b"]])
+
+
+def test_assign_matches_brute_force_where_edges_are_peers_too() -> None:
+    # Random cases whose peers are edges with cameras of their own (ids shared): the exact
+    # assignment is the brute-force optimum over the combinations without chains or cycles,
+    # and the greedy one has none either.
+    rng = random.Random(20261225)
+    weights = Weights(alpha=2.0, beta=1.0)
+    served = 0
+    for _ in range(60):
+        n = rng.randint(2, 4)
+        edges, targets = random_case(rng, n, rng.randint(1, n))
+        targets = [
+            t if t.kind == "cloud" else dataclasses.replace(t, target_id=f"e{i}")
+            for i, t in enumerate(targets, -1)
+        ]
+        best = brute_force(edges, targets, weights, no_chains)
+        result = assign(edges, targets, weights)
+        combo = [result[e.edge_id] for e in edges]
+        check_capacity(edges, targets, result)
+        assert no_chains(edges, combo)
+        assert sum(not o.feasible for o in combo) == best[0]
+        assert sum(o.cost for o in combo) == pytest.approx(best[1], rel=1e-9, abs=1e-12)
+        served += any(o.placement.startswith(PEER_PREFIX) for o in combo)
+        greedy = assign(edges, targets, weights, exact_max_edges=0)
+        check_capacity(edges, targets, greedy)
+        assert no_chains(edges, [greedy[e.edge_id] for e in edges])
+    assert served > 10, served  # the cases must exercise peers serving
 
 
 def test_capacity_limits_offloads() -> None:
