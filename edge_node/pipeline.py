@@ -282,16 +282,71 @@ class EdgeStats:
 PipelineStats = EdgeStats
 
 
-class EdgePipeline:
-    """Tracking + local TSDF fusion + fragment packing for one camera."""
+# What a fragment's encoding holds besides its blocks, at most: a frame's index, time and pose
+# (8 + 8 + 128 bytes) and, if it is a keyframe, each keypoint's position, descriptor and frame
+# (12 + 32 + 4); plus the message's own fields, headers and sealing (a generous 64 KiB).
+_FRAME_BYTES = 8 + 8 + 128
+_KEYPOINT_BYTES = 12 + 32 + 4
+_FRAGMENT_FIXED_BYTES = 64 * 1024
 
-    def __init__(self, edge_id: str, intrinsics: Intrinsics, params: EdgeParams | None = None) -> None:
+
+def block_wire_bytes(block_resolution: int) -> int:
+    """The most bytes one voxel block can take in a fragment, uncompressed: its key (3 int32)
+    and per voxel a TSDF byte, a weight byte and three colour bytes."""
+    return 12 + 5 * block_resolution**3
+
+
+def fragment_block_budget(params: EdgeParams, max_fragment_bytes: int) -> int:
+    """The most voxel blocks a fragment may hold so that its encoding cannot exceed
+    ``max_fragment_bytes`` (a node's ``max_payload_bytes``), compressed or not: what is left
+    after its frames' poses and keypoints (every frame a keyframe with ``orb_features``
+    keypoints, at worst) and 1 % for the encoding, at :func:`block_wire_bytes` a block.
+
+    Raises ``ValueError`` when not one block fits: those settings could make a fragment that
+    no node accepts. With the defaults (64 MiB, 20 frames of 500 keypoints, 16³ blocks) it is
+    3,215 blocks; a 7-Scenes fragment holds about 200 (135–199 in the first 300 frames).
+    """
+    per_frame = _FRAME_BYTES + params.orb_features * _KEYPOINT_BYTES
+    room = int(0.99 * max_fragment_bytes) - _FRAGMENT_FIXED_BYTES - params.fragment_frames * per_frame
+    blocks = room // block_wire_bytes(params.fusion.block_resolution)
+    if blocks < 1:
+        raise ValueError(
+            f"a fragment of {params.fragment_frames} frames with up to {params.orb_features} keypoints "
+            f"each leaves no room for a voxel block under {max_fragment_bytes} bytes: raise "
+            "max_payload_bytes, or lower edge.params.fragment_frames or orb_features"
+        )
+    return int(blocks)
+
+
+class EdgePipeline:
+    """Tracking + local TSDF fusion + fragment packing for one camera.
+
+    With ``max_fragment_bytes`` (the node's ``max_payload_bytes``) a fragment's block budget is
+    at most :func:`fragment_block_budget`, so that every fragment it makes can be sent: a
+    fragment that would hold more closes early, as at ``fusion.block_count``.
+    """
+
+    def __init__(
+        self,
+        edge_id: str,
+        intrinsics: Intrinsics,
+        params: EdgeParams | None = None,
+        *,
+        max_fragment_bytes: int | None = None,
+    ) -> None:
         self.edge_id = edge_id
         self.params = params or EdgeParams()
         self.intrinsics = intrinsics
         self.K = intrinsics.matrix()
         self.tracker = FrameToFrameTracker(self.K, self.params.tracking)
-        self.volume = FragmentVolume(self.params.fusion)
+        # The fragments' grid settings: the configured ones, with the budget that keeps a
+        # fragment under the payload limit where that is the lower.
+        self.fusion_params = self.params.fusion
+        if max_fragment_bytes is not None:
+            budget = fragment_block_budget(self.params, max_fragment_bytes)
+            if budget < self.fusion_params.block_count:
+                self.fusion_params = self.fusion_params.model_copy(update={"block_count": budget})
+        self.volume = FragmentVolume(self.fusion_params)
         self.orb = OrbExtractor(self.params.orb_features, self.params.tracking.depth_max_m)
         self.stats = EdgeStats()
         self.cache = BlockCache(self.params.cache_window_fragments, self.params.cache_send_references)
@@ -489,7 +544,7 @@ class EdgePipeline:
         frag, vol = self._open, self.volume
         assert frag is not None
         self._open = None
-        self.volume = self._spare if self._spare is not None else FragmentVolume(self.params.fusion)
+        self.volume = self._spare if self._spare is not None else FragmentVolume(self.fusion_params)
         self._spare = None
         box: list[object] = []
 

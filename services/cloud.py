@@ -140,7 +140,11 @@ class CloudNode(Node):
         # (A stream-head query travels the same queue: see _on_stream_query.)
         self.frames_inbox: queue.Queue[FramePacket | OffloadEnd | zenoh.Query] = queue.Queue(maxsize=256)
         self.workers = OffloadWorkers(
-            settings.edge.params, self._ingest_local, self.log, resume_seq=self._held_next_seq
+            settings.edge.params,
+            self._ingest_local,
+            self.log,
+            resume_seq=self._held_next_seq,
+            max_fragment_bytes=settings.max_payload_bytes,
         )
         self.frames_rejected = 0
         self.frames_via_peer = 0  # offloaded frames a peer forwarded (cloud-via:<peer>)

@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from cloud_node.fusion import CloudParams
-from edge_node.pipeline import EdgeParams
+from edge_node.pipeline import EdgeParams, fragment_block_budget
 from proto.codec import Limits
 
 
@@ -410,6 +410,14 @@ class Settings(BaseSettings):
     scheduler: SchedulerSection = Field(default_factory=SchedulerSection)
     run: RunSection = Field(default_factory=RunSection)
     sealing: SealingSection = Field(default_factory=SealingSection)
+
+    @model_validator(mode="after")
+    def _fragments_fit(self) -> Settings:
+        # Every fragment a node makes must be one the others accept: its block budget is cut to
+        # fit max_payload_bytes; settings that leave no room for a block are refused here, at
+        # the start, not by the first fragment that would not encode.
+        fragment_block_budget(self.edge.params, self.max_payload_bytes)
+        return self
 
     def limits(self) -> Limits:
         return Limits(max_payload_bytes=self.max_payload_bytes)

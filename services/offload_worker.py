@@ -77,8 +77,10 @@ class OffloadWorkers:
         on_fragment: Callable[[Fragment], None],
         log: logging.Logger,
         resume_seq: Callable[[str], int | None] | None = None,
+        max_fragment_bytes: int | None = None,
     ) -> None:
         self.params = params
+        self.max_fragment_bytes = max_fragment_bytes  # each fragment's block budget fits it
         self._on_fragment = on_fragment
         self._callback_s = 0.0
         self._callback_cpu_s = 0.0
@@ -154,7 +156,9 @@ class OffloadWorkers:
         w = self.sessions.get(edge_id)
         starts = pkt.seq == 0 and (pkt.fragment_seq_start is not None or pkt.T_edge_cam_ref is not None)
         if starts:
-            pipeline = EdgePipeline(edge_id, frame.intrinsics, self.params)
+            pipeline = EdgePipeline(
+                edge_id, frame.intrinsics, self.params, max_fragment_bytes=self.max_fragment_bytes
+            )
             w = self.sessions[edge_id] = OffloadSession(pkt.session, pipeline)
             pipeline.next_seq = w.start_seq = pkt.fragment_seq_start or 0
             if pkt.T_edge_cam_ref is not None:

@@ -72,3 +72,12 @@ def test_config_command_prints_the_resolved_configuration(
     assert Settings(**got) == load_settings(cfg)
     res = CliRunner().invoke(app, ["config", "--options"])
     assert res.exit_code == 0 and "edge.params.fusion.voxel_size_m" in res.stdout
+
+
+def test_settings_whose_fragments_could_not_be_sent_are_refused_at_the_start() -> None:
+    # 20 frames of 500 keypoints take up to 483 kB of a fragment: under 575 kB no voxel block
+    # fits, so such a fragment could be one no node accepts.
+    with pytest.raises(ValidationError, match="no room for a voxel block under 400000 bytes"):
+        load_settings(overrides={"max_payload_bytes": 400_000})
+    assert load_settings(overrides={"max_payload_bytes": 400_000, "edge": {"params": {"orb_features": 50}}})
+    assert load_settings(overrides={"max_payload_bytes": 1_000_000}).max_payload_bytes == 1_000_000

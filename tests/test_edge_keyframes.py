@@ -168,6 +168,36 @@ def test_fragments_close_by_motion_and_by_block_budget(room: SyntheticSource) ->
     assert all(len(f.block_keys) <= fusion.block_count for f in out)
 
 
+def test_fragments_close_to_fit_the_payload_limit(room: SyntheticSource) -> None:
+    """With a payload limit a fragment's block budget is cut to what fits in it at worst, so a
+    long fragment closes early (every frame kept, in one fragment each) and each one encodes
+    under the limit; a limit that fits no block is refused when the pipeline is made."""
+    from edge_node.pipeline import block_wire_bytes, fragment_block_budget
+    from proto import Limits, encode
+
+    frames = [room.frame(i) for i in range(16)]
+    params = EdgeParams(fragment_frames=1000, orb_features=0, integrate_max_gap_frames=0)
+    probe = EdgePipeline("p", room.intrinsics, params)
+    probe.process(frames[0])
+    one = probe.volume.block_count()
+    limit = int((64 * 1024 + 1000 * 144 + int(one * 1.3) * block_wire_bytes(16)) / 0.99) + 1000
+    budget = fragment_block_budget(params, limit)
+    assert one < budget < 1.4 * one
+    assert probe.fusion_params.block_count == params.fusion.block_count  # no limit given: as configured
+    pipe = EdgePipeline("e1", room.intrinsics, params, max_fragment_bytes=limit)
+    assert pipe.fusion_params.block_count == budget
+    out = [frag for f in frames for frag in pipe.process(f)]
+    last = pipe.finish()
+    assert pipe.stats.fragments_budget_closed >= 1 and last is not None
+    idx = np.concatenate([f.frame_indices for f in [*out, last]])
+    assert idx.tolist() == list(range(16))
+    for frag in [*out, last]:
+        assert len(frag.block_keys) <= budget
+        assert len(encode(frag, limits=Limits(max_payload_bytes=limit))) <= limit
+    with pytest.raises(ValueError, match="no room for a voxel block"):
+        EdgePipeline("e2", room.intrinsics, params, max_fragment_bytes=200_000)
+
+
 def test_tsdf_step_error_is_bounded() -> None:
     from edge_node.pipeline import step_tsdf
 
