@@ -29,6 +29,8 @@ from services.config import Settings
 from services.runtime import BLOCK, Node
 
 HEARTBEAT_S = 2.0
+# A node whose clock is further than this off from ours is named once in the log.
+CLOCK_WARN_S = 1.0
 # Until an edge has measured a real transfer, assume a modest Wi-Fi link rather than none.
 DEFAULT_LINK_BPS = 50e6
 # Compressed bytes of one offloaded 640x480 frame (JPEG colour + PNG depth), measured on the
@@ -105,6 +107,7 @@ class SchedulerNode(Node):
         self.placements: dict[str, str] = {}
         self.changes = 0
         self.nodes_lost = 0
+        self.clock_offset_s: dict[str, float] = {}  # per node: our clock at arrival less its stamp
 
     def _profile(self, name: str) -> DeviceProfile | None:
         if name not in self._profiles:
@@ -123,6 +126,20 @@ class SchedulerNode(Node):
             self.log.warning("refused telemetry on %s: %s", sample.key_expr, e)
             return
         self.telemetry_received += 1
+        # Observations are timed by this node's clock, when they arrive: an edge's clock may be
+        # off from ours (another host), and staleness and smoothing compare with our own now.
+        # Zenoh delivers one publisher's samples in order, so their order is the edge's.
+        received_s = time.time()
+        offset_s = received_s - tel.unix_s  # the edge's clock behind ours, plus the transit
+        if abs(offset_s) > CLOCK_WARN_S and tel.node_id not in self.clock_offset_s:
+            self.log.warning(
+                "%s's clock is %.1f s %s this scheduler's (observations are timed on arrival)",
+                tel.node_id,
+                abs(offset_s),
+                "behind" if offset_s > 0 else "ahead of",
+            )
+        self.clock_offset_s[tel.node_id] = offset_s
+        tel = tel.model_copy(update={"unix_s": received_s})
         prof = self._profile(tel.profile)
         if prof is None:
             return
@@ -429,4 +446,7 @@ class SchedulerNode(Node):
             # period against the top level (None while offloading). The edges report their
             # energy at the top level: nothing here sets a CPU frequency.
             "dvfs": dict(self.dvfs),
+            # Each node's latest telemetry: our clock at its arrival less the node's own stamp
+            # (its clock's offset plus the transit; observations are timed on arrival).
+            "telemetry_clock_offset_s": dict(self.clock_offset_s),
         }

@@ -1212,6 +1212,45 @@ def test_scheduler_service_decides_at_once_for_a_new_edge() -> None:
     assert not node._decide_now.is_set() and "idle" not in node.policy.edges
 
 
+def test_telemetry_is_timed_on_arrival_so_an_edge_whose_clock_is_off_is_still_placed(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """An edge on another host whose clock is an hour behind (or ahead): its telemetry, stamped
+    by its own clock, would be older (newer) than ``stale_after_s`` by ours and never count.
+    The scheduler times each observation when it arrives, names the offset once in its log and
+    in its status, and decides for the edge."""
+    import time
+
+    import zenoh
+
+    from proto import encode
+    from services.config import Settings
+    from services.scheduler_service import SchedulerNode
+
+    class Sample:
+        def __init__(self, tel: Telemetry) -> None:
+            self.key_expr = "t"
+            self.payload = zenoh.ZBytes(encode(tel))
+
+    node = SchedulerNode(Settings())
+    for edge_id, offset_s in (("behind", -3600.0), ("ahead", 3600.0)):
+        for k in range(2):
+            tel = _edge_telemetry(
+                node_id=edge_id, unix_s=time.time() + offset_s + k, fps_target=10.0, frames_left=50
+            )
+            node._on_telemetry(Sample(tel))
+    now = time.time()
+    assert node.policy.edges["behind"].unix_s == pytest.approx(now, abs=5.0)
+    decisions = node.policy.decide(now)
+    assert set(decisions) == {"behind", "ahead"}
+    offsets = node.stats()["telemetry_clock_offset_s"]
+    assert offsets["behind"] == pytest.approx(3599.0, abs=5.0) and offsets["ahead"] == pytest.approx(
+        -3601.0, abs=5.0
+    )
+    warned = [r.getMessage() for r in caplog.records if "clock is" in r.getMessage()]
+    assert len(warned) == 2 and "behind" in warned[0] and "ahead of" in warned[1], warned
+
+
 def test_eight_overloaded_edges_sharing_a_small_cloud_and_peers_do_not_flap() -> None:
     # The overload regime of the 8-edge test: nothing keeps up (local 1.1 s per 0.1 s frame),
     # the cloud slows with every edge on it (0.11 s × (1 + 0.3·n)) and has room for less than
