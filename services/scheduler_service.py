@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from typing import Any
 
 import zenoh
@@ -29,8 +30,10 @@ from services.config import Settings
 from services.runtime import BLOCK, Node
 
 HEARTBEAT_S = 2.0
-# A node whose clock is further than this off from ours is named once in the log.
+# A node whose clock is further than this off from ours is named in the log (once while it lives).
 CLOCK_WARN_S = 1.0
+# Telemetry samples over which a node's clock offset is the smallest arrival - stamp.
+CLOCK_WINDOW = 10
 # Until an edge has measured a real transfer, assume a modest Wi-Fi link rather than none.
 DEFAULT_LINK_BPS = 50e6
 # Compressed bytes of one offloaded 640x480 frame (JPEG colour + PNG depth), measured on the
@@ -107,7 +110,10 @@ class SchedulerNode(Node):
         self.placements: dict[str, str] = {}
         self.changes = 0
         self.nodes_lost = 0
-        self.clock_offset_s: dict[str, float] = {}  # per node: our clock at arrival less its stamp
+        # Per node: our clock less its own (the smallest arrival - stamp of its last samples).
+        self.clock_offset_s: dict[str, float] = {}
+        self._clock_samples: dict[str, deque[float]] = {}
+        self._clock_warned: set[str] = set()  # named in the log (again after it was lost)
 
     def _profile(self, name: str) -> DeviceProfile | None:
         if name not in self._profiles:
@@ -118,6 +124,30 @@ class SchedulerNode(Node):
                 return None
         return self._profiles[name]
 
+    def _our_time(self, node_id: str, stamp_s: float) -> float:
+        """A node's telemetry stamp on this scheduler's clock.
+
+        The node's clock may be off from ours (another host): staleness and smoothing compare
+        with our own now. Its offset is the smallest ``arrival - stamp`` of its last
+        ``CLOCK_WINDOW`` samples (the one with the least transit): the samples keep the node's
+        own spacing (a backlog that arrives at once is still weighted by when it was measured,
+        and counts as old), and one that arrives is never timed later than its arrival. A clock
+        stepped forward is followed at once, one stepped back after ``CLOCK_WINDOW`` samples."""
+        received_s = time.time()
+        window = self._clock_samples.setdefault(node_id, deque(maxlen=CLOCK_WINDOW))
+        window.append(received_s - stamp_s)
+        offset_s = min(window)
+        self.clock_offset_s[node_id] = offset_s
+        if abs(offset_s) > CLOCK_WARN_S and node_id not in self._clock_warned:
+            self._clock_warned.add(node_id)
+            self.log.warning(
+                "%s's clock is %.1f s %s this scheduler's (its telemetry is re-timed)",
+                node_id,
+                abs(offset_s),
+                "behind" if offset_s > 0 else "ahead of",
+            )
+        return stamp_s + offset_s
+
     def _on_telemetry(self, sample: zenoh.Sample) -> None:
         try:
             tel = decode(sample.payload.to_bytes(), Telemetry, limits=self.limits)
@@ -126,20 +156,7 @@ class SchedulerNode(Node):
             self.log.warning("refused telemetry on %s: %s", sample.key_expr, e)
             return
         self.telemetry_received += 1
-        # Observations are timed by this node's clock, when they arrive: an edge's clock may be
-        # off from ours (another host), and staleness and smoothing compare with our own now.
-        # Zenoh delivers one publisher's samples in order, so their order is the edge's.
-        received_s = time.time()
-        offset_s = received_s - tel.unix_s  # the edge's clock behind ours, plus the transit
-        if abs(offset_s) > CLOCK_WARN_S and tel.node_id not in self.clock_offset_s:
-            self.log.warning(
-                "%s's clock is %.1f s %s this scheduler's (observations are timed on arrival)",
-                tel.node_id,
-                abs(offset_s),
-                "behind" if offset_s > 0 else "ahead of",
-            )
-        self.clock_offset_s[tel.node_id] = offset_s
-        tel = tel.model_copy(update={"unix_s": received_s})
+        tel = tel.model_copy(update={"unix_s": self._our_time(tel.node_id, tel.unix_s)})
         prof = self._profile(tel.profile)
         if prof is None:
             return
@@ -289,6 +306,8 @@ class SchedulerNode(Node):
             self.policy.remove_edge(node_id)
             self._edge_px.pop(node_id, None)
             self._unmeasured.pop(node_id, None)
+            self._clock_samples.pop(node_id, None)  # a restarted node's clock is measured anew
+            self._clock_warned.discard(node_id)
             self._refresh_priors()
         if known:
             self.nodes_lost += 1
@@ -446,7 +465,7 @@ class SchedulerNode(Node):
             # period against the top level (None while offloading). The edges report their
             # energy at the top level: nothing here sets a CPU frequency.
             "dvfs": dict(self.dvfs),
-            # Each node's latest telemetry: our clock at its arrival less the node's own stamp
-            # (its clock's offset plus the transit; observations are timed on arrival).
+            # Each node's clock offset: our clock less its own, the smallest arrival - stamp of
+            # its last telemetry samples (so the least transit); its telemetry is re-timed by it.
             "telemetry_clock_offset_s": dict(self.clock_offset_s),
         }

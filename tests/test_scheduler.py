@@ -1212,17 +1212,20 @@ def test_scheduler_service_decides_at_once_for_a_new_edge() -> None:
     assert not node._decide_now.is_set() and "idle" not in node.policy.edges
 
 
-def test_telemetry_is_timed_on_arrival_so_an_edge_whose_clock_is_off_is_still_placed(
-    caplog: pytest.LogCaptureFixture,
+def test_telemetry_is_retimed_to_the_schedulers_clock_so_an_edge_whose_clock_is_off_is_placed(
+    caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """An edge on another host whose clock is an hour behind (or ahead): its telemetry, stamped
-    by its own clock, would be older (newer) than ``stale_after_s`` by ours and never count.
-    The scheduler times each observation when it arrives, names the offset once in its log and
-    in its status, and decides for the edge."""
-    import time
+    """Edges on other hosts whose clocks are an hour behind and ahead: stamped by their own
+    clocks, their telemetry would be older (newer) than ``stale_after_s`` by ours and never
+    count. The scheduler maps each stamp onto its own clock with the node's offset (the smallest
+    arrival - stamp of its last samples), names the offset once in its log and in its status,
+    and decides for both. A backlog that arrives at once keeps the spacing it was measured with
+    (so its smoothing weights) and counts as old; a clock stepped forward is followed at once."""
+    from types import SimpleNamespace
 
     import zenoh
 
+    import services.scheduler_service as service
     from proto import encode
     from services.config import Settings
     from services.scheduler_service import SchedulerNode
@@ -1232,23 +1235,42 @@ def test_telemetry_is_timed_on_arrival_so_an_edge_whose_clock_is_off_is_still_pl
             self.key_expr = "t"
             self.payload = zenoh.ZBytes(encode(tel))
 
+    now = [1_000_000.0]
+    real = service.time
+
+    class Clock(SimpleNamespace):
+        def __getattr__(self, name: str) -> object:
+            return getattr(real, name)  # all but time() as they are
+
+    monkeypatch.setattr(service, "time", Clock(time=lambda: now[0]))  # the service's clock only
     node = SchedulerNode(Settings())
-    for edge_id, offset_s in (("behind", -3600.0), ("ahead", 3600.0)):
-        for k in range(2):
-            tel = _edge_telemetry(
-                node_id=edge_id, unix_s=time.time() + offset_s + k, fps_target=10.0, frames_left=50
-            )
-            node._on_telemetry(Sample(tel))
-    now = time.time()
-    assert node.policy.edges["behind"].unix_s == pytest.approx(now, abs=5.0)
-    decisions = node.policy.decide(now)
-    assert set(decisions) == {"behind", "ahead"}
+
+    def send(edge_id: str, stamp_s: float) -> None:
+        tel = _edge_telemetry(node_id=edge_id, unix_s=stamp_s, fps_target=10.0, frames_left=50)
+        node._on_telemetry(Sample(tel))
+
+    t0 = now[0]
+    for k in range(3):  # on time, one a second
+        now[0] = t0 + k
+        send("behind", t0 + k - 3600.0)
+        send("ahead", t0 + k + 3600.0)
+    assert node.policy.edges["behind"].unix_s == pytest.approx(t0 + 2)
+    assert node.policy.edges["ahead"].unix_s == pytest.approx(t0 + 2)
+    assert set(node.policy.decide(t0 + 2)) == {"behind", "ahead"}
+    times = []
+    now[0] = t0 + 6  # three samples held up on the way arrive together
+    for k in range(3, 6):
+        send("behind", t0 + k - 3600.0)
+        times.append(node.policy.edges["behind"].unix_s)
+    assert times == pytest.approx([t0 + 3, t0 + 4, t0 + 5])  # when they were measured
     offsets = node.stats()["telemetry_clock_offset_s"]
-    assert offsets["behind"] == pytest.approx(3599.0, abs=5.0) and offsets["ahead"] == pytest.approx(
-        -3601.0, abs=5.0
-    )
+    assert offsets == pytest.approx({"behind": 3600.0, "ahead": -3600.0})
     warned = [r.getMessage() for r in caplog.records if "clock is" in r.getMessage()]
     assert len(warned) == 2 and "behind" in warned[0] and "ahead of" in warned[1], warned
+    now[0] = t0 + 7
+    send("behind", t0 + 7 - 3590.0)  # its clock stepped 10 s forward
+    assert node.policy.edges["behind"].unix_s == pytest.approx(t0 + 7)
+    assert node.stats()["telemetry_clock_offset_s"]["behind"] == pytest.approx(3590.0)
 
 
 def test_eight_overloaded_edges_sharing_a_small_cloud_and_peers_do_not_flap() -> None:
