@@ -296,6 +296,38 @@ def block_wire_bytes(block_resolution: int) -> int:
     return 12 + 5 * block_resolution**3
 
 
+# The least room a fragment must have for its blocks, in voxels (512 blocks of 16³): one frame
+# alone can need hundreds of blocks (a 160x120 synthetic room frame 177 of 16³, a 7-Scenes
+# fragment of 20 frames 135-199), and a frame that does not fit an empty fragment stops fusion.
+MIN_FRAGMENT_VOXELS = 512 * 16**3
+
+
+def _fragment_room_bytes(params: EdgeParams, max_fragment_bytes: int) -> int:
+    per_frame = _FRAME_BYTES + params.orb_features * _KEYPOINT_BYTES
+    return int(0.99 * max_fragment_bytes) - _FRAGMENT_FIXED_BYTES - params.fragment_frames * per_frame
+
+
+def check_fragment_room(params: EdgeParams, max_fragment_bytes: int) -> None:
+    """Refuse settings whose fragments, cut to fit ``max_fragment_bytes``, would have room for
+    fewer than :data:`MIN_FRAGMENT_VOXELS` voxels: the first large frame would not fit an empty
+    one. The message names the least ``max_payload_bytes`` that does."""
+    r3 = params.fusion.block_resolution**3
+    need_blocks = -(-MIN_FRAGMENT_VOXELS // r3)
+    if (
+        _fragment_room_bytes(params, max_fragment_bytes) // block_wire_bytes(params.fusion.block_resolution)
+        >= need_blocks
+    ):
+        return
+    overhead = _fragment_room_bytes(params, 0)  # (negative: what is not blocks)
+    least = int((need_blocks * block_wire_bytes(params.fusion.block_resolution) - overhead) / 0.99) + 1
+    raise ValueError(
+        f"max_payload_bytes {max_fragment_bytes} leaves a fragment of {params.fragment_frames} frames "
+        f"(up to {params.orb_features} keypoints each) room for fewer than {need_blocks} voxel blocks "
+        f"of {params.fusion.block_resolution}³ at worst, and one frame can need hundreds: "
+        f"raise max_payload_bytes to at least {least}, or lower edge.params.fragment_frames or orb_features"
+    )
+
+
 def fragment_block_budget(params: EdgeParams, max_fragment_bytes: int) -> int:
     """The most voxel blocks a fragment may hold so that its encoding cannot exceed
     ``max_fragment_bytes`` (a node's ``max_payload_bytes``), compressed or not: what is left
@@ -306,9 +338,9 @@ def fragment_block_budget(params: EdgeParams, max_fragment_bytes: int) -> int:
     no node accepts. With the defaults (64 MiB, 20 frames of 500 keypoints, 16³ blocks) it is
     3,215 blocks; a 7-Scenes fragment holds about 200 (135–199 in the first 300 frames).
     """
-    per_frame = _FRAME_BYTES + params.orb_features * _KEYPOINT_BYTES
-    room = int(0.99 * max_fragment_bytes) - _FRAGMENT_FIXED_BYTES - params.fragment_frames * per_frame
-    blocks = room // block_wire_bytes(params.fusion.block_resolution)
+    blocks = _fragment_room_bytes(params, max_fragment_bytes) // block_wire_bytes(
+        params.fusion.block_resolution
+    )
     if blocks < 1:
         raise ValueError(
             f"a fragment of {params.fragment_frames} frames with up to {params.orb_features} keypoints "

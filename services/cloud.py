@@ -144,7 +144,7 @@ class CloudNode(Node):
             self._ingest_local,
             self.log,
             resume_seq=self._held_next_seq,
-            max_fragment_bytes=settings.max_payload_bytes,
+            max_fragment_bytes=settings.fragment_bytes_limit(),
         )
         self.frames_rejected = 0
         self.frames_via_peer = 0  # offloaded frames a peer forwarded (cloud-via:<peer>)

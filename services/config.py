@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from cloud_node.fusion import CloudParams
-from edge_node.pipeline import EdgeParams, fragment_block_budget
+from edge_node.pipeline import EdgeParams, check_fragment_room
 from proto.codec import Limits
 
 
@@ -414,13 +414,19 @@ class Settings(BaseSettings):
     @model_validator(mode="after")
     def _fragments_fit(self) -> Settings:
         # Every fragment a node makes must be one the others accept: its block budget is cut to
-        # fit max_payload_bytes; settings that leave no room for a block are refused here, at
-        # the start, not by the first fragment that would not encode.
-        fragment_block_budget(self.edge.params, self.max_payload_bytes)
+        # fit the limits; settings that leave too little room for a frame's blocks are refused
+        # here, at the start, not by the first fragment or frame that would not fit.
+        check_fragment_room(self.edge.params, self.fragment_bytes_limit())
         return self
 
     def limits(self) -> Limits:
         return Limits(max_payload_bytes=self.max_payload_bytes)
+
+    def fragment_bytes_limit(self) -> int:
+        """The most bytes a fragment may take: its encoding (``max_payload_bytes``) and its
+        arrays decoded (``Limits.max_decoded_bytes``) must both fit."""
+        limits = self.limits()
+        return min(limits.max_payload_bytes, limits.max_decoded_bytes)
 
 
 def _deep_update(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:

@@ -279,7 +279,7 @@ class EdgeNode(Node):
         else:
             self.source = open_source(es.dataset, **part)
         self.pipeline = EdgePipeline(
-            es.id, self.source.intrinsics, es.params, max_fragment_bytes=settings.max_payload_bytes
+            es.id, self.source.intrinsics, es.params, max_fragment_bytes=settings.fragment_bytes_limit()
         )
         self.device = load_profile(es.profile)
         self.limits = settings.limits()
@@ -375,7 +375,7 @@ class EdgeNode(Node):
         # As a peer: frames other edges offload here, fused with the cloud's worker code.
         self.peer_inbox: queue.Queue[FramePacket | OffloadEnd] = queue.Queue(maxsize=256)
         self.peer_workers = OffloadWorkers(
-            es.params, self._relay, self.log, max_fragment_bytes=settings.max_payload_bytes
+            es.params, self._relay, self.log, max_fragment_bytes=settings.fragment_bytes_limit()
         )
         self.peer_ms: list[float] = []  # per served message, throttle stall included
         self.relay_outboxes: dict[str, Outbox] = {}

@@ -75,9 +75,26 @@ def test_config_command_prints_the_resolved_configuration(
 
 
 def test_settings_whose_fragments_could_not_be_sent_are_refused_at_the_start() -> None:
-    # 20 frames of 500 keypoints take up to 483 kB of a fragment: under 575 kB no voxel block
-    # fits, so such a fragment could be one no node accepts.
-    with pytest.raises(ValidationError, match="no room for a voxel block under 400000 bytes"):
-        load_settings(overrides={"max_payload_bytes": 400_000})
-    assert load_settings(overrides={"max_payload_bytes": 400_000, "edge": {"params": {"orb_features": 50}}})
-    assert load_settings(overrides={"max_payload_bytes": 1_000_000}).max_payload_bytes == 1_000_000
+    # A fragment's blocks are cut to what fits the payload limit at worst (20 frames of 500
+    # keypoints take up to 483 kB of it, a 16³ block 20.5 kB); under about 11.2 MB that leaves
+    # room for fewer than 512 blocks, where one frame alone can need hundreds: refused, with
+    # the least limit that works.
+    with pytest.raises(ValidationError, match="raise max_payload_bytes to at least 11151839"):
+        load_settings(overrides={"max_payload_bytes": 1_000_000})
+    assert load_settings(overrides={"max_payload_bytes": 11_151_839})
+    with pytest.raises(ValidationError, match="fewer than 512 voxel blocks"):
+        load_settings(overrides={"max_payload_bytes": 11_151_838})
+    # Fewer keypoints leave more room; 8³ blocks need as many voxels (4096 blocks).
+    assert load_settings(
+        overrides={"max_payload_bytes": 11_000_000, "edge": {"params": {"orb_features": 50}}}
+    )
+    with pytest.raises(ValidationError, match="fewer than 4096 voxel blocks of 8³"):
+        load_settings(
+            overrides={
+                "max_payload_bytes": 8_000_000,
+                "edge": {"params": {"fusion": {"block_resolution": 8}}},
+            }
+        )
+    # The fragment's decoded arrays must fit too: the budget is under both limits.
+    huge = load_settings(overrides={"max_payload_bytes": 1 << 31})
+    assert huge.fragment_bytes_limit() == huge.limits().max_decoded_bytes < 1 << 31
