@@ -78,12 +78,11 @@ def _print_summary(report: dict[str, Any]) -> None:
 
 
 def _run(settings, dataset: str, out: Path, edges: int) -> None:
-    from edge_node.sources import SourceError
     from services.orchestrator import RunError, run_local
 
     try:
         report = run_local(settings, dataset, out, n_edges=edges)
-    except SourceError as e:
+    except ValueError as e:  # a source that cannot be read, an edge's settings (edge_overrides)
         _fail(str(e))
     except RunError as e:
         console.print(f"[red]run failed:[/red] {e}")

@@ -28,6 +28,7 @@ import zenoh
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from edge_node.pipeline import check_fragment_room
 from edge_node.sources import SourceError, open_source
 from edge_node.sources.live import is_live_spec, replay_recording
 from proto import Keys, NodeStatus, decode
@@ -96,6 +97,10 @@ def edge_settings(base: Settings, edge_id: str, dataset: str, start: int, stop: 
     else:
         edge |= {"start": 0, "stop": 1, "serve_only": True}  # the source only gives intrinsics
     es.edge = type(es.edge).model_validate(edge)
+    try:
+        check_fragment_room(es.edge.params, es.fragment_bytes_limit())
+    except ValueError as e:
+        raise ValueError(f"run.edge_overrides[{edge_id!r}]: {e}") from e
     return es
 
 
@@ -269,6 +274,10 @@ def run_local(
     resolved.run.port = port
     resolved.edge.dataset = str(dataset)
     write_settings(resolved, out_dir / "config.json")
+    # Every edge's settings, checked before anything starts (an override can make one unusable).
+    edge_cfgs = [
+        edge_settings(base, eid, str(dataset), a, b) for eid, (a, b) in zip(edge_ids, parts, strict=True)
+    ]
     with ExitStack() as stack:
         stack.callback(cluster.stop_all)
         router_cfg = base.model_copy(deep=True)
@@ -289,8 +298,7 @@ def run_local(
             if time.time() > deadline:
                 raise RunError("cloud and scheduler did not come up in time (see run/logs)")
             time.sleep(0.2)
-        for eid, (a, b) in zip(edge_ids, parts, strict=True):
-            es = edge_settings(base, eid, str(dataset), a, b)
+        for eid, es in zip(edge_ids, edge_cfgs, strict=True):
             cluster.start("edge", eid, es)
 
         statuses = _watch(session, keys, cluster, edge_ids, base, parts, console)
