@@ -304,7 +304,7 @@ MIN_FRAGMENT_VOXELS = 512 * 16**3
 
 def _fragment_room_bytes(params: EdgeParams, max_fragment_bytes: int) -> int:
     per_frame = _FRAME_BYTES + params.orb_features * _KEYPOINT_BYTES
-    return int(0.99 * max_fragment_bytes) - _FRAGMENT_FIXED_BYTES - params.fragment_frames * per_frame
+    return max_fragment_bytes * 99 // 100 - _FRAGMENT_FIXED_BYTES - params.fragment_frames * per_frame
 
 
 def check_fragment_room(params: EdgeParams, max_fragment_bytes: int) -> None:
@@ -318,10 +318,12 @@ def check_fragment_room(params: EdgeParams, max_fragment_bytes: int) -> None:
         >= need_blocks
     ):
         return
-    overhead = _fragment_room_bytes(params, 0)  # (negative: what is not blocks)
-    least = int((need_blocks * block_wire_bytes(params.fusion.block_resolution) - overhead) / 0.99) + 1
+    # The least m with m * 99 // 100 - overhead >= the blocks' bytes: m >= ceil(100 K / 99).
+    needed = need_blocks * block_wire_bytes(params.fusion.block_resolution) - _fragment_room_bytes(params, 0)
+    least = -(-100 * needed // 99)
     raise ValueError(
-        f"max_payload_bytes {max_fragment_bytes} leaves a fragment of {params.fragment_frames} frames "
+        f"a fragment limit of {max_fragment_bytes} bytes (max_payload_bytes) leaves a fragment of "
+        f"{params.fragment_frames} frames "
         f"(up to {params.orb_features} keypoints each) room for fewer than {need_blocks} voxel blocks "
         f"of {params.fusion.block_resolution}³ at worst, and one frame can need hundreds: "
         f"raise max_payload_bytes to at least {least}, or lower edge.params.fragment_frames or orb_features"

@@ -78,11 +78,12 @@ def _print_summary(report: dict[str, Any]) -> None:
 
 
 def _run(settings, dataset: str, out: Path, edges: int) -> None:
-    from services.orchestrator import RunError, run_local
+    from edge_node.sources import SourceError
+    from services.orchestrator import RunConfigError, RunError, run_local
 
     try:
         report = run_local(settings, dataset, out, n_edges=edges)
-    except ValueError as e:  # a source that cannot be read, an edge's settings (edge_overrides)
+    except (SourceError, RunConfigError) as e:  # a source that cannot be read, an edge's settings
         _fail(str(e))
     except RunError as e:
         console.print(f"[red]run failed:[/red] {e}")

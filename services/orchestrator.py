@@ -42,6 +42,10 @@ class RunError(RuntimeError):
     """The run could not complete (a service died, a timeout passed)."""
 
 
+class RunConfigError(ValueError):
+    """The run's settings cannot work (found before anything starts)."""
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -100,7 +104,7 @@ def edge_settings(base: Settings, edge_id: str, dataset: str, start: int, stop: 
     try:
         check_fragment_room(es.edge.params, es.fragment_bytes_limit())
     except ValueError as e:
-        raise ValueError(f"run.edge_overrides[{edge_id!r}]: {e}") from e
+        raise RunConfigError(f"{edge_id}'s settings (with run.edge_overrides[{edge_id!r}]): {e}") from e
     return es
 
 
@@ -273,11 +277,11 @@ def run_local(
     resolved.run.edges = n_edges
     resolved.run.port = port
     resolved.edge.dataset = str(dataset)
-    write_settings(resolved, out_dir / "config.json")
     # Every edge's settings, checked before anything starts (an override can make one unusable).
     edge_cfgs = [
         edge_settings(base, eid, str(dataset), a, b) for eid, (a, b) in zip(edge_ids, parts, strict=True)
     ]
+    write_settings(resolved, out_dir / "config.json")
     with ExitStack() as stack:
         stack.callback(cluster.stop_all)
         router_cfg = base.model_copy(deep=True)

@@ -113,6 +113,7 @@ class SchedulerNode(Node):
         # Per node: our clock less its own (the smallest arrival - stamp of its last samples).
         self.clock_offset_s: dict[str, float] = {}
         self._clock_samples: dict[str, deque[float]] = {}
+        self._last_mapped_s: dict[str, float] = {}  # each node's latest sample, on our clock
         self._clock_warned: set[str] = set()  # named in the log (again after it was lost)
 
     def _profile(self, name: str) -> DeviceProfile | None:
@@ -132,11 +133,19 @@ class SchedulerNode(Node):
         ``CLOCK_WINDOW`` samples (the one with the least transit): the samples keep the node's
         own spacing (a backlog that arrives at once is still weighted by when it was measured,
         and counts as old), and one that arrives is never timed later than its arrival. A clock
-        stepped forward is followed at once, one stepped back after ``CLOCK_WINDOW`` samples."""
+        stepped forward is followed at once; one stepped back (or a node restarted with a clock
+        further behind) would map a sample before the one held, which Zenoh's in-order delivery
+        rules out otherwise: the window then starts again from that sample."""
         received_s = time.time()
         window = self._clock_samples.setdefault(node_id, deque(maxlen=CLOCK_WINDOW))
         window.append(received_s - stamp_s)
         offset_s = min(window)
+        last_s = self._last_mapped_s.get(node_id)
+        if last_s is not None and stamp_s + offset_s < last_s:
+            window.clear()
+            window.append(received_s - stamp_s)
+            offset_s = received_s - stamp_s
+        self._last_mapped_s[node_id] = stamp_s + offset_s
         self.clock_offset_s[node_id] = offset_s
         if abs(offset_s) > CLOCK_WARN_S and node_id not in self._clock_warned:
             self._clock_warned.add(node_id)
@@ -156,7 +165,8 @@ class SchedulerNode(Node):
             self.log.warning("refused telemetry on %s: %s", sample.key_expr, e)
             return
         self.telemetry_received += 1
-        tel = tel.model_copy(update={"unix_s": self._our_time(tel.node_id, tel.unix_s)})
+        with self._lock:  # (the clock windows are dropped under it when a node is lost)
+            tel = tel.model_copy(update={"unix_s": self._our_time(tel.node_id, tel.unix_s)})
         prof = self._profile(tel.profile)
         if prof is None:
             return
@@ -307,6 +317,8 @@ class SchedulerNode(Node):
             self._edge_px.pop(node_id, None)
             self._unmeasured.pop(node_id, None)
             self._clock_samples.pop(node_id, None)  # a restarted node's clock is measured anew
+            self._last_mapped_s.pop(node_id, None)
+            self.clock_offset_s.pop(node_id, None)
             self._clock_warned.discard(node_id)
             self._refresh_priors()
         if known:

@@ -177,7 +177,10 @@ def test_edge_parts_and_overrides() -> None:
     assert not es0.edge.serve_only and (es0.edge.start, es0.edge.stop) == (0, 6) and es0.edge.cpu_share == 1
     # An override that leaves its fragments too little room under the payload limit is named.
     base.run.edge_overrides = {"edge1": {"params": {"fragment_frames": 2500}}}
-    with pytest.raises(ValueError, match=r"run.edge_overrides\['edge1'\]: .* fewer than 512 voxel blocks"):
+    with pytest.raises(
+        ValueError,
+        match=r"edge1's settings \(with run.edge_overrides\['edge1'\]\): .* fewer than 512 voxel blocks",
+    ):
         edge_settings(base, "edge1", "synthetic", 0, 6)
     assert edge_settings(base, "edge0", "synthetic", 0, 6).edge.params.fragment_frames == 20
 

@@ -1271,6 +1271,15 @@ def test_telemetry_is_retimed_to_the_schedulers_clock_so_an_edge_whose_clock_is_
     send("behind", t0 + 7 - 3590.0)  # its clock stepped 10 s forward
     assert node.policy.edges["behind"].unix_s == pytest.approx(t0 + 7)
     assert node.stats()["telemetry_clock_offset_s"]["behind"] == pytest.approx(3590.0)
+    now[0] = t0 + 8
+    send("behind", t0 + 8 - 3620.0)  # and 30 s back (or it restarted): followed at once too
+    assert node.policy.edges["behind"].unix_s == pytest.approx(t0 + 8)
+    assert node.stats()["telemetry_clock_offset_s"]["behind"] == pytest.approx(3620.0)
+    # A lost node is forgotten with its clock: warned about again if it comes back off.
+    node._on_liveliness(SimpleNamespace(kind=zenoh.SampleKind.DELETE, key_expr=node.keys.alive("behind")))
+    assert "behind" not in node.stats()["telemetry_clock_offset_s"]
+    send("behind", t0 + 8 - 3620.0)
+    assert len([r for r in caplog.records if "clock is" in r.getMessage()]) == 3
 
 
 def test_eight_overloaded_edges_sharing_a_small_cloud_and_peers_do_not_flap() -> None:
