@@ -307,16 +307,20 @@ def _fragment_room_bytes(params: EdgeParams, max_fragment_bytes: int) -> int:
     return max_fragment_bytes * 99 // 100 - _FRAGMENT_FIXED_BYTES - params.fragment_frames * per_frame
 
 
+def _room_blocks(params: EdgeParams, max_fragment_bytes: int) -> int:
+    """Blocks that fit in a fragment's room at worst (negative when its frames alone overflow)."""
+    return _fragment_room_bytes(params, max_fragment_bytes) // block_wire_bytes(
+        params.fusion.block_resolution
+    )
+
+
 def check_fragment_room(params: EdgeParams, max_fragment_bytes: int) -> None:
     """Refuse settings whose fragments, cut to fit ``max_fragment_bytes``, would have room for
     fewer than :data:`MIN_FRAGMENT_VOXELS` voxels: the first large frame would not fit an empty
     one. The message names the least ``max_payload_bytes`` that does."""
     r3 = params.fusion.block_resolution**3
     need_blocks = -(-MIN_FRAGMENT_VOXELS // r3)
-    if (
-        _fragment_room_bytes(params, max_fragment_bytes) // block_wire_bytes(params.fusion.block_resolution)
-        >= need_blocks
-    ):
+    if _room_blocks(params, max_fragment_bytes) >= need_blocks:
         return
     # The least m with m * 99 // 100 - overhead >= the blocks' bytes: m >= ceil(100 K / 99).
     needed = need_blocks * block_wire_bytes(params.fusion.block_resolution) - _fragment_room_bytes(params, 0)
@@ -340,9 +344,7 @@ def fragment_block_budget(params: EdgeParams, max_fragment_bytes: int) -> int:
     no node accepts. With the defaults (64 MiB, 20 frames of 500 keypoints, 16³ blocks) it is
     3,215 blocks; a 7-Scenes fragment holds about 200 (135–199 in the first 300 frames).
     """
-    blocks = _fragment_room_bytes(params, max_fragment_bytes) // block_wire_bytes(
-        params.fusion.block_resolution
-    )
+    blocks = _room_blocks(params, max_fragment_bytes)
     if blocks < 1:
         raise ValueError(
             f"a fragment of {params.fragment_frames} frames with up to {params.orb_features} keypoints "

@@ -445,16 +445,13 @@ class EdgeNode(Node):
             rate = 8 * len(payload) / dt
             with self._lock:
                 told = self._told_rates[1 if lan else 0]
+                held = self._lan_samples if lan else self._rate_samples
+                window = rate_window([*held[-4:], rate], told, LINK_STEP_RATIO, run=LINK_STEP_SAMPLES)
+                est = float(np.median(window))
                 if lan:
-                    self._lan_samples = rate_window(
-                        [*self._lan_samples[-4:], rate], told, LINK_STEP_RATIO, run=LINK_STEP_SAMPLES
-                    )
-                    self.lan_rate_bps = est = float(np.median(self._lan_samples))
+                    self._lan_samples, self.lan_rate_bps = window, est
                 else:
-                    self._rate_samples = rate_window(
-                        [*self._rate_samples[-4:], rate], told, LINK_STEP_RATIO, run=LINK_STEP_SAMPLES
-                    )
-                    self.link_rate_bps = est = float(np.median(self._rate_samples))
+                    self._rate_samples, self.link_rate_bps = window, est
                 if is_step(told, est, LINK_STEP_RATIO):
                     self._link_stepped = True
         return dt
