@@ -605,6 +605,21 @@ class _Roles:
     edge_ids: Sequence[str]
     peer_of: Sequence[Mapping[int, str]]
 
+    @classmethod
+    def of(cls, edge_ids: Sequence[str], options: Sequence[Sequence[OptionCost]]) -> _Roles:
+        """The roles of edges ``edge_ids`` with option lists ``options`` (one list per edge)."""
+        return cls(
+            list(edge_ids),
+            [
+                {
+                    j: o.target_id
+                    for j, o in enumerate(opts)
+                    if o.placement.startswith(PEER_PREFIX) and o.target_id
+                }
+                for opts in options
+            ],
+        )
+
     def allows(
         self, i: int, option_index: int, target_id: str | None, off: Mapping[str, int], srv: Mapping[str, int]
     ) -> bool:
@@ -754,8 +769,10 @@ def _no_offload_chains(
 ) -> list[int]:
     """A peer that takes another edge's frames fuses its own frames itself.
 
-    The per-edge options cannot see chains or cycles (A -> peer B while B -> peer A). Offloads
-    are accepted in order of their saving against local; one that would offload a peer already
+    The per-edge options cannot see chains or cycles (A -> peer B while B -> peer A). The
+    :class:`Scheduler`'s solve keeps this rule itself (``_Roles``); this pass guards what
+    ``_overloaded_offloads`` moves after it. Offloads are accepted in order of their saving
+    against local; one that would offload a peer already
     serving, or offload to an edge already offloading, falls back to local. With ``current``
     (each edge's current option index, or None) edges that keep their placement are settled
     first, and an edge whose new choice conflicts keeps its current one if that still fits:
@@ -842,23 +859,12 @@ def assign(
         for e, opts in zip(edges, options, strict=True)
     ]
     spare = {t.target_id: t.spare_fps for t in targets}
-    roles = _Roles(
-        ids,
-        [
-            {
-                j: o.target_id
-                for j, o in enumerate(opts)
-                if o.placement.startswith(PEER_PREFIX) and o.target_id
-            }
-            for opts in options
-        ],
-    )
     chosen = _solve(
         cands,
         spare,
         exact_max_edges=exact_max_edges,
         exact_max_combinations=exact_max_combinations,
-        roles=roles,
+        roles=_Roles.of(ids, options),
     )
     return {e.edge_id: opts[j] for e, opts, j in zip(edges, options, chosen, strict=True)}
 
@@ -925,7 +931,8 @@ class Scheduler:
     option closest to keeping up is taken (smallest bottleneck in frame periods; a target
     without enough spare capacity counts as delivering its spare rate), subject to the same
     gating. A peer that takes another edge's frames fuses its own frames locally (no chains or
-    cycles of offloads).
+    cycles of offloads): a rule of the joint solve, as in :func:`assign`, so that an edge kept
+    off a chain takes its next best placement (the cloud, say), not local.
     """
 
     def __init__(
@@ -1101,6 +1108,7 @@ class Scheduler:
             spare,
             exact_max_edges=self.exact_max_edges,
             exact_max_combinations=self.exact_max_combinations,
+            roles=_Roles.of([e.edge_id for e in edges], options),
         )
         chosen = self._overloaded_offloads(edges, options, list(chosen), targets, gates)
         held = [

@@ -767,6 +767,17 @@ def test_assign_makes_no_offload_cycle_between_two_edges_that_are_each_others_pe
         assert no_chains([a, b], [result["a"], result["b"]])
 
 
+def random_case_edges_as_peers(rng: random.Random):
+    """A random case of 2-4 edges whose peers are edges with cameras of their own (ids shared)."""
+    n = rng.randint(2, 4)
+    edges, targets = random_case(rng, n, rng.randint(1, n))
+    targets = [
+        t if t.kind == "cloud" else dataclasses.replace(t, target_id=f"e{i}")
+        for i, t in enumerate(targets, -1)
+    ]
+    return edges, targets
+
+
 def test_assign_matches_brute_force_where_edges_are_peers_too() -> None:
     # Random cases whose peers are edges with cameras of their own (ids shared): the exact
     # assignment is the brute-force optimum over the combinations without chains or cycles,
@@ -775,12 +786,7 @@ def test_assign_matches_brute_force_where_edges_are_peers_too() -> None:
     weights = Weights(alpha=2.0, beta=1.0)
     served = 0
     for _ in range(60):
-        n = rng.randint(2, 4)
-        edges, targets = random_case(rng, n, rng.randint(1, n))
-        targets = [
-            t if t.kind == "cloud" else dataclasses.replace(t, target_id=f"e{i}")
-            for i, t in enumerate(targets, -1)
-        ]
+        edges, targets = random_case_edges_as_peers(rng)
         best = brute_force(edges, targets, weights, no_chains)
         result = assign(edges, targets, weights)
         combo = [result[e.edge_id] for e in edges]
@@ -793,6 +799,57 @@ def test_assign_matches_brute_force_where_edges_are_peers_too() -> None:
         check_capacity(edges, targets, greedy)
         assert no_chains(edges, [greedy[e.edge_id] for e in edges])
     assert served > 10, served  # the cases must exercise peers serving
+
+
+def test_the_scheduler_solves_with_the_no_chains_rule_not_after_it() -> None:
+    # Two slow edges (local: C = 0.38125, hand-computed in the greedy test above), each the
+    # other's peer (C = 0.305), and a cloud on the edge's own profile whose C is 0.309 (the
+    # three checked against evaluate_option below). Each on its own would take its peer; without
+    # chains that leaves peer + local = 0.68625 or cloud + cloud = 0.618. Before, the Scheduler
+    # solved without the rule and then sent the edge with the smaller saving back to local
+    # (0.68625, 11 % dearer); assign() and the Scheduler now agree.
+    a = make_edge("a", t_exec_local_s=0.09)
+    b = make_edge("b", t_exec_local_s=0.09)
+    targets = [
+        make_target(x, "peer", profile=EDGE_PROFILE, load_fps=0.0, t_exec_s_per_frame=0.03) for x in "ab"
+    ] + [make_target("c", "cloud", profile=EDGE_PROFILE, t_exec_s_per_frame=0.031)]
+    assert evaluate_option(a, LOCAL, None, Weights()).cost == pytest.approx(0.38125)
+    assert evaluate_option(a, f"{PEER_PREFIX}b", targets[1], Weights()).cost == pytest.approx(0.305)
+    assert evaluate_option(a, CLOUD, targets[2], Weights()).cost == pytest.approx(0.309)
+    s = Scheduler(stale_after_s=1000)
+    for e in (a, b):
+        s.update_edge(e)
+    for t in targets:
+        s.update_target(t)
+    got = s.decide(100.0)
+    assert {e: d.placement for e, d in got.items()} == {"a": CLOUD, "b": CLOUD}
+    assert {e: o.placement for e, o in assign([a, b], targets).items()} == {"a": CLOUD, "b": CLOUD}
+
+
+def test_the_schedulers_first_decision_matches_brute_force_where_edges_are_peers_too() -> None:
+    # As the assign() test above, through the stateful Scheduler's first decision (no placement
+    # held, so no gating): where the optimum keeps every edge up, its Σ C is the brute-force
+    # optimum without chains or cycles, and there are never chains or cycles.
+    rng = random.Random(20261226)
+    weights = Weights(alpha=2.0, beta=1.0)
+    compared = served = 0
+    for _ in range(60):
+        edges, targets = random_case_edges_as_peers(rng)
+        s = Scheduler(weights, stale_after_s=1000)
+        for e in edges:
+            s.update_edge(e)
+        for t in targets:
+            s.update_target(t)
+        got = s.decide(100.0)
+        combo = [got[e.edge_id].option for e in edges]
+        assert no_chains(edges, combo)
+        best = brute_force(edges, targets, weights, no_chains)
+        if best[0] == 0:
+            compared += 1
+            assert all(o.feasible for o in combo)
+            assert sum(o.cost for o in combo) == pytest.approx(best[1], rel=1e-9, abs=1e-12)
+        served += any(o.placement.startswith(PEER_PREFIX) for o in combo)
+    assert compared > 20 and served > 10, (compared, served)
 
 
 def test_capacity_limits_offloads() -> None:
