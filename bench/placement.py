@@ -548,6 +548,11 @@ def run_placement_bench(
     for name in names:
         if name not in SCENARIOS:
             raise PlacementBenchError(f"unknown scenario {name!r}: one of {', '.join(SCENARIOS)} or 'all'")
+    # Every scenario's frames checked first, not after the ones before it have run.
+    for name in names:
+        need = 2 * len(SCENARIOS[name].cameras)
+        if frames is not None and frames < need:
+            raise PlacementBenchError(f"--frames must be at least {need} for {name}, got {frames}")
     json_out = Path(json_out)
     out_dir = Path(out_dir) if out_dir is not None else json_out.with_name(f"{json_out.stem}-runs")
     console = Console(stderr=True, quiet=quiet)

@@ -284,7 +284,9 @@ def write_key_file(
     k = _check_key(key) if key is not None else generate_key()
     p = Path(path)
     if p.exists() and not overwrite:
-        raise SealingKeyError(f"{p}: exists; refusing to overwrite a key file (pass overwrite=True)")
+        raise SealingKeyError(
+            f"{p}: exists; refusing to overwrite a key file (overwrite=True; on the command line --force)"
+        )
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(p.name + ".tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, stat.S_IRUSR | stat.S_IWUSR)

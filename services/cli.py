@@ -36,6 +36,12 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
+def _validation_line(e) -> str:
+    """A pydantic ValidationError's first error in one line: where, and what is wrong."""
+    err = e.errors()[0]
+    return f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}"
+
+
 def _settings(config: Path | None, overrides: dict[str, Any]):
     from pydantic import ValidationError
 
@@ -44,10 +50,23 @@ def _settings(config: Path | None, overrides: dict[str, Any]):
     try:
         return load_settings(config, overrides)
     except ValidationError as e:
-        err = e.errors()[0]
-        _fail(f"invalid configuration: {'.'.join(str(x) for x in err['loc'])}: {err['msg']}")
+        _fail(f"invalid configuration: {_validation_line(e)}")
     except ValueError as e:
         _fail(str(e))
+
+
+def _writable_file(path: Path | None, what: str = "--json") -> None:
+    """Fail before any work if ``path`` cannot be written: its folder must exist (and be a
+    folder, writable) and the path itself must not be a folder."""
+    if path is None:
+        return
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        _fail(f"{what} {path}: is a folder, not a file")
+    if not parent.is_dir():
+        _fail(f"{what} {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        _fail(f"{what} {path}: folder {parent} is not writable")
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="JSON config file")]
@@ -83,7 +102,7 @@ def _run(settings, dataset: str, out: Path, edges: int) -> None:
 
     try:
         report = run_local(settings, dataset, out, n_edges=edges)
-    except (SourceError, RunConfigError) as e:  # a source that cannot be read, an edge's settings
+    except (SourceError, RunConfigError) as e:  # a source that cannot be read, bad run settings
         _fail(str(e))
     except RunError as e:
         console.print(f"[red]run failed:[/red] {e}")
@@ -97,22 +116,32 @@ def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="output directory")] = Path("out/demo"),
     frames: Annotated[int, typer.Option(help="frames to render", min=10)] = 240,
     laps: Annotated[float, typer.Option(help="times the camera circles the room", min=0.1)] = 2.0,
-    edges: Annotated[int, typer.Option(help="edge processes", min=1, max=16)] = 2,
+    edges: Annotated[
+        int | None, typer.Option(help="edge processes [default: run.edges, 2]", min=1, max=16)
+    ] = None,
     preset: Annotated[str, typer.Option(help="synthetic scene preset")] = "room",
     config: ConfigOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
     """Render the built-in synthetic scene and reconstruct it with every service on this machine."""
+    from pydantic import ValidationError
+
     from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
     from edge_node.sources.tum import write_tum_folder
+    from services.orchestrator import check_output_dir, edge_parts
 
-    settings = _settings(config, {"run": {"quiet": quiet}})
-    scene_dir = out / "scene"
-    console.print(f"rendering synthetic scene '{preset}' ({frames} frames) to {scene_dir}")
+    settings = _settings(config, {"run": {"quiet": True}} if quiet else {})
+    n_edges = edges or settings.run.edges
     try:
         cfg = SyntheticConfig.from_preset(preset, frames=frames, laps=laps)
-    except ValueError as e:
+        edge_parts(frames, n_edges, settings.run.edge_frames)
+        check_output_dir(out)
+    except ValidationError as e:
+        _fail(f"invalid scene: {_validation_line(e)}")
+    except ValueError as e:  # an unknown preset; more edges than frames; an unusable --out
         _fail(str(e))
+    scene_dir = out / "scene"
+    console.print(f"rendering synthetic scene '{preset}' ({frames} frames) to {scene_dir}")
     src = SyntheticSource(cfg)
     write_tum_folder(
         scene_dir,
@@ -121,14 +150,17 @@ def demo(
         gt_mesh=src.visible_mesh(),
         gt_mesh_full=src.scene_mesh(),
     )
-    _run(settings, str(scene_dir), out, edges)
+    _run(settings, str(scene_dir), out, n_edges)
 
 
 @app.command()
 def run(
     dataset: Annotated[str, typer.Option("--dataset", "-d", help="TUM-layout folder, or 'synthetic'")],
     out: Annotated[Path, typer.Option("--out", "-o", help="output directory")] = Path("out/run"),
-    edges: Annotated[int, typer.Option(help="edge processes (each takes a part)", min=1, max=64)] = 2,
+    edges: Annotated[
+        int | None,
+        typer.Option(help="edge processes, each takes a part [default: run.edges, 2]", min=1, max=64),
+    ] = None,
     config: ConfigOpt = None,
     quiet: QuietOpt = False,
     tls: Annotated[bool, typer.Option(help="mutual TLS and access control between the processes")] = False,
@@ -140,15 +172,16 @@ def run(
     from edge_node.sources import SourceError, open_source
     from services.orchestrator import recording_of
 
-    run_over = {"quiet": quiet, **({"tls": True} if tls else {}), **({"seal": True} if seal else {})}
-    settings = _settings(config, {"run": run_over})
+    run_over = {**({"quiet": True} if quiet else {}), **({"tls": True} if tls else {})}
+    settings = _settings(config, {"run": run_over | ({"seal": True} if seal else {})})
+    n_edges = edges or settings.run.edges
     try:
         n_frames = len(open_source(recording_of(dataset)))
     except SourceError as e:
         _fail(str(e))
-    if n_frames < edges:
-        _fail(f"{dataset}: {n_frames} frame(s) cannot be split over {edges} edges (use --edges {n_frames})")
-    _run(settings, dataset, out, edges)
+    if n_frames < n_edges and settings.run.edge_frames is None:
+        _fail(f"{dataset}: {n_frames} frame(s) cannot be split over {n_edges} edges (use --edges {n_frames})")
+    _run(settings, dataset, out, n_edges)
 
 
 @app.command()
@@ -187,6 +220,14 @@ def serve(
         }[role]
     )
     setup_logging(ident, settings.log_level)
+    import zenoh
+
+    from services.runtime import ZenohConfigError, zenoh_config, zenoh_error_text
+
+    try:  # a bad endpoint or zenoh.cfg entry: one line now, not a traceback from the node
+        zenoh_config(settings.zenoh, ident, settings.site)
+    except ZenohConfigError as e:
+        _fail(str(e))
     if role is Role.router:
         from services.router import RouterNode
 
@@ -207,7 +248,11 @@ def serve(
         from services.scheduler_service import SchedulerNode
 
         node = SchedulerNode(settings)
-    raise typer.Exit(node.run())
+    try:
+        rc = node.run()
+    except zenoh.ZError as e:  # a router or peer that cannot open (an address in use, say)
+        _fail(f"zenoh {settings.zenoh.mode} cannot open: {zenoh_error_text(e)}")
+    raise typer.Exit(rc)
 
 
 @app.command()
@@ -218,7 +263,7 @@ def certs(
     nodes: Annotated[
         list[str] | None, typer.Option("--node", help="node id (repeat); default: compose names")
     ] = None,
-    days: Annotated[int, typer.Option(help="validity in days", min=1)] = 365,
+    days: Annotated[int, typer.Option(help="validity in days", min=1, max=36500)] = 365,
     force: Annotated[bool, typer.Option(help="overwrite: a new CA and new certificates")] = False,
 ) -> None:
     """Create the private CA and per-node certificates for Zenoh mutual TLS (idempotent)."""
@@ -228,6 +273,8 @@ def certs(
         res = make_certs(out, list(nodes or DEFAULT_NODES), days=days, overwrite=force)
     except CertError as e:
         _fail(str(e))
+    except OSError as e:  # the folder cannot be made or written
+        _fail(f"{out}: {e.strerror or e}")
     made = ", ".join(res["created"]) or "nothing (all present)"
     console.print(f"{out}: created {made}; {len(res['nodes'])} node certificates")
 
@@ -259,14 +306,18 @@ def eval_cmd(
 
     if not dataset.is_dir():
         _fail(f"{dataset}: dataset folder not found")
+    _writable_file(json_out)
     try:
         res = evaluate(dataset, run_dir, threshold_m=threshold_m)
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     text = json.dumps(res, indent=2)
-    if json_out:
-        json_out.write_text(text + "\n")
     print(text)
+    if json_out:
+        try:
+            json_out.write_text(text + "\n")
+        except OSError as e:
+            _fail(f"--json {json_out}: {e.strerror or e} (the figures are printed above)")
 
 
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks: each prints its figures and writes JSON.")
@@ -285,7 +336,7 @@ def bench_edge(
     """The edge pipeline alone against Open3D's single-process dense SLAM loop, same frames."""
     from bench.edge_bench import run_edge_bench
 
-    _bench(lambda: run_edge_bench(dataset, json_out, frames=frames, quiet=quiet))
+    _bench(lambda: run_edge_bench(dataset, json_out, frames=frames, quiet=quiet), json_out)
 
 
 @bench_app.command("compare")
@@ -301,7 +352,7 @@ def bench_compare(
     """edgerecon (all services) against Open3D's single-process dense SLAM loop, as ratios."""
     from bench.compare import run_compare
 
-    _bench(lambda: run_compare(dataset, json_out, frames=frames, edges=edges, quiet=quiet))
+    _bench(lambda: run_compare(dataset, json_out, frames=frames, edges=edges, quiet=quiet), json_out)
 
 
 @bench_app.command("casestudy")
@@ -313,7 +364,7 @@ def bench_casestudy(
     """The seed's case study: object from N views, refinement, honest tables."""
     from bench.casestudy import run_casestudy
 
-    _bench(lambda: run_casestudy(json_out, quick=quick, quiet=quiet))
+    _bench(lambda: run_casestudy(json_out, quick=quick, quiet=quiet), json_out)
 
 
 @bench_app.command("placement")
@@ -342,7 +393,10 @@ def bench_placement(
     from bench.placement import PlacementBenchError, run_placement_bench
 
     try:
-        _bench(lambda: run_placement_bench(scenario, json_out, frames=frames, quiet=quiet, repeats=repeats))
+        _bench(
+            lambda: run_placement_bench(scenario, json_out, frames=frames, quiet=quiet, repeats=repeats),
+            json_out,
+        )
     except PlacementBenchError as e:
         _fail(str(e))
 
@@ -355,7 +409,7 @@ def bench_security(
     """Cost of end-to-end sealing: time per MB and E_security = P_active * T_encrypt per device."""
     from bench.security import run_security_bench
 
-    _bench(lambda: run_security_bench(json_out, quiet=quiet))
+    _bench(lambda: run_security_bench(json_out, quiet=quiet), json_out)
 
 
 @bench_app.command("gt-consistency")
@@ -375,17 +429,26 @@ def bench_gt_consistency(
     _bench(
         lambda: run_gt_consistency(
             dataset, json_out, pairs=pairs, min_gap=min_gap, frames=frames, quiet=quiet
-        )
+        ),
+        json_out,
     )
 
 
-def _bench(fn) -> None:
+def _bench(fn, json_out: Path) -> None:
+    """Run a benchmark whose figures go to ``json_out`` (checked writable first): a source
+    that cannot be read, a file that cannot be written or bad settings (``EDGERECON_*``) end it
+    with one line."""
+    from pydantic import ValidationError
+
     from edge_node.sources import SourceError
 
+    _writable_file(json_out)
     try:
         fn()
-    except (SourceError, FileNotFoundError) as e:
+    except (SourceError, OSError) as e:
         _fail(str(e))
+    except ValidationError as e:
+        _fail(f"invalid configuration: {_validation_line(e)}")
 
 
 @app.command("config")
@@ -470,18 +533,23 @@ def report(
     run_dir: Annotated[Path, typer.Argument(help="a run directory (with report.json)")],
 ) -> None:
     """(Re)build report.html and its PNG figures for a run directory."""
-    from evaluation.report import write_report
+    from evaluation.report import ReportError, write_report
 
     if not (run_dir / "report.json").exists():
         _fail(f"{run_dir}/report.json not found")
-    path = write_report(run_dir)
+    try:
+        path = write_report(run_dir)
+    except ReportError as e:
+        _fail(str(e))
     console.print(f"wrote {path}")
 
 
 @app.command()
 def view(
     connect: Annotated[str, typer.Option(help="zenoh endpoint of a router, e.g. tcp/127.0.0.1:7447")],
-    port: Annotated[int, typer.Option(help="HTTP port of the viewer page")] = 8080,
+    port: Annotated[
+        int, typer.Option(help="HTTP port of the viewer page (0: any free one)", min=0, max=65535)
+    ] = 8080,
     site: Annotated[str, typer.Option(help="edgerecon site")] = "local",
 ) -> None:
     """A live 3-D view of the cloud's mesh, the edges' poses and placements, in the browser."""

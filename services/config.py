@@ -9,6 +9,7 @@ flags. The resolved configuration is written next to every result (``config.json
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -153,7 +154,7 @@ class EdgeSection(_Section):
     @classmethod
     def _schedule(cls, v: list[tuple[float, float]]) -> list[tuple[float, float]]:
         for t_s, bps in v:
-            if t_s < 0 or bps <= 0:
+            if not (math.isfinite(t_s) and math.isfinite(bps)) or t_s < 0 or bps <= 0:
                 raise ValueError(f"link_rate_schedule entry ({t_s}, {bps}) needs t_s >= 0 and bps > 0")
         return sorted(v)
 
@@ -444,11 +445,22 @@ def load_settings(config_file: Path | None = None, overrides: dict[str, Any] | N
     data: dict[str, Any] = {}
     if config_file is not None:
         try:
-            data = json.loads(Path(config_file).read_text())
+            data = json.loads(Path(config_file).read_text(encoding="utf-8"))
         except FileNotFoundError as e:
             raise ValueError(f"{config_file}: config file not found") from e
+        except IsADirectoryError as e:
+            raise ValueError(f"{config_file}: is a folder, not a config file") from e
+        except OSError as e:
+            raise ValueError(f"{config_file}: cannot read the config file ({e.strerror or e})") from e
+        except UnicodeDecodeError as e:
+            raise ValueError(f"{config_file}: not valid JSON (not UTF-8 text: byte {e.start})") from e
         except json.JSONDecodeError as e:
             raise ValueError(f"{config_file}: not valid JSON ({e.msg} at line {e.lineno})") from e
+        if not isinstance(data, dict):
+            raise ValueError(
+                f"{config_file}: the top level must be a JSON object of settings "
+                f'(e.g. {{"edge": {{...}}}}), got {type(data).__name__}'
+            )
     env = Settings().model_dump(exclude_unset=True)  # what the environment set
     merged = _deep_update(_deep_update(data, env), overrides or {})
     return Settings(**merged)

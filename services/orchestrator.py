@@ -33,7 +33,7 @@ from edge_node.sources import SourceError, open_source
 from edge_node.sources.live import is_live_spec, replay_recording
 from proto import Keys, NodeStatus, decode
 from services.config import Settings, write_settings
-from services.runtime import query_statuses, zenoh_config
+from services.runtime import ZenohConfigError, query_statuses, zenoh_config
 
 log = logging.getLogger("edgerecon.run")
 
@@ -64,11 +64,13 @@ def edge_parts(n_frames: int, n_edges: int, edge_frames: list[int] | None) -> li
     """Each edge's ``[start, stop)`` of the sequence: even parts, or ``edge_frames`` counts in order
     (0: an idle edge, ``(start, start)``, that only serves peers)."""
     if edge_frames is None:
+        if n_edges > n_frames:
+            raise RunConfigError(f"{n_frames} frame(s) cannot be split over {n_edges} edges")
         return split_frames(n_frames, n_edges)
     if len(edge_frames) != n_edges or any(n < 0 for n in edge_frames):
-        raise ValueError(f"run.edge_frames must give {n_edges} counts >= 0, got {edge_frames}")
+        raise RunConfigError(f"run.edge_frames must give {n_edges} counts >= 0, got {edge_frames}")
     if sum(edge_frames) > n_frames or not any(edge_frames):
-        raise ValueError(f"run.edge_frames {edge_frames} must sum to 1..{n_frames} frames")
+        raise RunConfigError(f"run.edge_frames {edge_frames} must sum to 1..{n_frames} frames")
     bounds = np.cumsum([0, *edge_frames])
     return [(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
 
@@ -212,6 +214,48 @@ def _alive_ids(session: zenoh.Session, keys: Keys) -> set[str]:
     return ids
 
 
+RUN_MARKER = ".edgerecon-run"
+
+
+def stale_outputs(out_dir: Path) -> tuple[Path, ...]:
+    """What a run leaves in ``out_dir`` that the next run there removes first (an old store
+    would be reloaded and mixed into the new map)."""
+    return (out_dir / "cloud-store", out_dir / "run", out_dir / "mesh.ply", out_dir / "trajectory.txt")
+
+
+def check_output_dir(out_dir: Path) -> list[Path]:
+    """Refuse an ``out_dir`` a run cannot use: a file, or a folder that holds what a run would
+    remove (:func:`stale_outputs`) but was not made by a run (no ``config.json``, no
+    ``RUN_MARKER``). Returns the stale paths there; changes nothing."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise RunConfigError(f"{out_dir}: the output path is a file, not a folder")
+    there = [p for p in stale_outputs(out_dir) if p.exists() or p.is_symlink()]
+    ours = (out_dir / "config.json").is_file() or (out_dir / RUN_MARKER).is_file()
+    if there and not ours:
+        names = ", ".join(p.name for p in there)
+        raise RunConfigError(
+            f"{out_dir}: holds {names} but no config.json, so it is not an edgerecon run's output "
+            "folder: refusing to delete them (choose another --out, or remove them yourself)"
+        )
+    return there
+
+
+def _clear_output(out_dir: Path) -> None:
+    """Make ``out_dir``, mark it as a run's, and remove the last run's results from it."""
+    there = check_output_dir(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / RUN_MARKER).write_text("an edgerecon run's output folder (edgerecon run/demo clears it)\n")
+    except OSError as e:
+        raise RunConfigError(f"{out_dir}: cannot make or write the output folder ({e.strerror or e})") from e
+    for p in there:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
 NO_SHEDDING_DEPTH = 1_000_000  # a backlog no run reaches: load shedding off
 
 
@@ -228,20 +272,30 @@ def run_local(
     console = console or Console(stderr=True, quiet=settings.run.quiet)
     n_edges = n_edges or settings.run.edges
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     source = open_source(recording_of(dataset))
     n_frames = len(source)
     parts = edge_parts(n_frames, n_edges, settings.run.edge_frames)
+    edge_ids = [f"edge{i}" for i in range(n_edges)]
+    unknown = sorted(set(settings.run.edge_overrides) - set(edge_ids))
+    if unknown:
+        raise RunConfigError(
+            f"run.edge_overrides names {', '.join(unknown)}, not in this run (edges: {', '.join(edge_ids)})"
+        )
+    # Every edge's settings, checked before anything is cleared or started (an override can
+    # make one unusable); made again below with the run's paths, keys and certificates.
+    for eid, (a, b) in zip(edge_ids, parts, strict=True):
+        edge_settings(settings, eid, str(dataset), a, b)
     port = settings.run.port or free_port()
     endpoint = f"{'tls' if settings.run.tls else 'tcp'}/127.0.0.1:{port}"
+    try:  # the nodes' zenoh settings (zenoh.cfg, zenoh.config_file) as the run gives them
+        zenoh_config(
+            settings.zenoh.model_copy(update={"mode": "client", "connect": [endpoint], "listen": []})
+        )
+    except ZenohConfigError as e:
+        raise RunConfigError(str(e)) from None
     work = out_dir / "run"
     store = out_dir / "cloud-store"
-    # A fresh run: an old store would be reloaded and mixed into this map.
-    for stale in (store, work, out_dir / "mesh.ply", out_dir / "trajectory.txt"):
-        if stale.is_dir():
-            shutil.rmtree(stale)
-        elif stale.exists():
-            stale.unlink()
+    _clear_output(out_dir)
 
     base = settings.model_copy(deep=True)
     base.zenoh.mode = "client"
@@ -258,7 +312,6 @@ def run_local(
         base.cloud.shed_inbox_depth = base.cloud.shed_all_depth = NO_SHEDDING_DEPTH
     cluster = LocalCluster(base, work)
     keys = Keys(base.site)
-    edge_ids = [f"edge{i}" for i in range(n_edges)]
     if settings.run.seal:
         from proto.sealing import write_key_file
 
@@ -277,7 +330,6 @@ def run_local(
     resolved.run.edges = n_edges
     resolved.run.port = port
     resolved.edge.dataset = str(dataset)
-    # Every edge's settings, checked before anything starts (an override can make one unusable).
     edge_cfgs = [
         edge_settings(base, eid, str(dataset), a, b) for eid, (a, b) in zip(edge_ids, parts, strict=True)
     ]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import signal
 import threading
 import time
@@ -21,19 +22,33 @@ RELIABLE = zenoh.Reliability.RELIABLE
 ROUTER_RETRY_S = 1.0  # a client node's wait between tries to reach its router at start-up
 
 
+class ZenohConfigError(ValueError):
+    """The zenoh settings cannot make a session config (a bad endpoint, key or JSON5 value)."""
+
+
 def zenoh_config(z: ZenohSection, node_id: str = "operator", site: str = "local") -> zenoh.Config:
     """A zenoh.Config from the config section (file first, then TLS and access control, then the
     explicit keys). ``node_id`` picks the TLS certificate (its common name is who the router's
     access control sees); tools that only watch use ``operator``."""
     from services.security import access_control_cfg, tls_cfg
 
-    conf = zenoh.Config.from_file(str(z.config_file)) if z.config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(z.mode))
+    try:
+        conf = zenoh.Config.from_file(str(z.config_file)) if z.config_file else zenoh.Config()
+    except zenoh.ZError as e:
+        raise ZenohConfigError(f"zenoh.config_file {z.config_file}: {zenoh_error_text(e)}") from None
+
+    def put(what: str, key: str, value: str) -> None:
+        try:
+            conf.insert_json5(key, value)
+        except zenoh.ZError as e:
+            raise ZenohConfigError(f"{what}: {zenoh_error_text(e)}") from None
+
+    put(f"zenoh.mode {z.mode}", "mode", json.dumps(z.mode))
     if z.connect:
-        conf.insert_json5("connect/endpoints", json.dumps(z.connect))
+        put(f"zenoh.connect {z.connect}", "connect/endpoints", json.dumps(z.connect))
     if z.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(z.listen))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
+        put(f"zenoh.listen {z.listen}", "listen/endpoints", json.dumps(z.listen))
+    put("zenoh.multicast_scouting", "scouting/multicast/enabled", json.dumps(z.multicast_scouting))
     extra: list[str] = []
     if z.tls_certs_dir is not None:
         extra += tls_cfg(z.tls_certs_dir, node_id, listen=z.mode == "router")
@@ -41,8 +56,18 @@ def zenoh_config(z: ZenohSection, node_id: str = "operator", site: str = "local"
             extra += access_control_cfg(z.access_control_edges, site)
     for item in [*extra, *z.cfg]:
         key, value = item.split(":", 1)
-        conf.insert_json5(key, value)
+        put(f"zenoh.cfg entry {item!r}", key, value)
     return conf
+
+
+def zenoh_error_text(e: BaseException) -> str:
+    """Zenoh's own message out of a ZError, without its Rust debug wrapping and source paths."""
+    text = str(e)
+    m = re.search(r'msg: "(.*?)", location', text, flags=re.S) or re.match(r'Str\("(.*)"\)', text)
+    if m:
+        text = m.group(1)
+    text = re.split(r" at /\S+", text)[0]
+    return " ".join(text.replace("\\n", " ").split()) or type(e).__name__
 
 
 def setup_logging(node_id: str, level: str = "INFO") -> None:

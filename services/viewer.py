@@ -485,7 +485,11 @@ def serve_viewer(connect: str, http_port: int, site: str) -> None:
 
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s viewer: %(message)s")
-    keys = Keys(site)
+    try:
+        keys = Keys(site)
+        conf = zenoh_config(ZenohSection(mode="client", connect=[connect]))
+    except (ProtoError, ValueError) as e:  # a bad site name; an endpoint zenoh cannot read
+        raise ViewerError(str(e)) from None
     state = ViewerState()
     state.set_source(f"{connect} (site {site})")
     stop = threading.Event()
@@ -521,7 +525,6 @@ def serve_viewer(connect: str, http_port: int, site: str) -> None:
         file=sys.stderr,
         flush=True,
     )
-    conf = zenoh_config(ZenohSection(mode="client", connect=[connect]))
     session = None
     try:
         while session is None:

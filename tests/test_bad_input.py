@@ -106,6 +106,16 @@ def _one_frame(d: Path) -> None:
     (d / "associations.txt").write_text(lines[0] + "\n")
 
 
+def _configured(text: str, problem: str, file: str | None = None) -> Case:
+    """``edgerecon run`` of the good folder with ``--config c.json`` holding ``text``."""
+    return Case(
+        lambda d: (d / "c.json").write_text(text),
+        file,
+        problem,
+        args=lambda d: [*_run(d), "--config", str(d / "c.json")],
+    )
+
+
 _OPENCV_NOISE = (
     "OpenCV logs [ WARN ]/[ERROR] lines for a corrupt PNG on fd 2 "
     "(patch: OPENCV_LOG_LEVEL=OFF in services.cli.main)"
@@ -211,6 +221,98 @@ CASES: dict[str, Case] = {
         args=lambda d: _run(d, "--edges", "0"),
         only_subprocess=True,  # the console script's main() is what formats usage errors
     ),
+    "config_not_an_object": _configured(
+        "[1, 2]", r"the top level must be a JSON object of settings .*got list", "c.json"
+    ),
+    "config_is_a_folder": Case(
+        lambda d: (d / "c.json").mkdir(),
+        "c.json",
+        r"is a folder, not a config file",
+        args=lambda d: [*_run(d), "--config", str(d / "c.json")],
+    ),
+    "link_schedule_nan": _configured(
+        '{"edge": {"link_rate_schedule": [[NaN, NaN]]}}',
+        r"invalid configuration: edge\.link_rate_schedule: .*needs t_s >= 0 and bps > 0",
+    ),
+    "bad_edge_frames": _configured(
+        '{"run": {"edge_frames": [5, 0, 1]}}', r"run\.edge_frames must give 2 counts >= 0, got \[5, 0, 1\]"
+    ),
+    "override_for_an_edge_not_in_the_run": _configured(
+        '{"run": {"edge_overrides": {"edge7": {"cpu_share": 0.5}}}}',
+        r"run\.edge_overrides names edge7, not in this run \(edges: edge0, edge1\)",
+    ),
+    # run.edges counts where --edges is not given: the override of edge2 is then checked
+    "run_edges_from_the_config": _configured(
+        '{"run": {"edges": 3, "edge_overrides": {"edge2": {"params": {"fragment_frames": 2500}}}}}',
+        r"edge2's settings .*fewer than 512 voxel blocks",
+    ),
+    "out_is_a_file": Case(
+        lambda d: (d / "out").write_text("not a folder\n"),
+        "out",
+        r"the output path is a file, not a folder",
+        args=lambda d: [*_run(d)[:-3], "--out", str(d / "out"), "--quiet"],
+    ),
+    "out_not_made_by_a_run": Case(
+        lambda d: (d / "out" / "run").mkdir(parents=True),
+        "out",
+        r"holds run but no config\.json, so it is not an edgerecon run's output folder: refusing",
+        args=lambda d: [*_run(d)[:-3], "--out", str(d / "out"), "--quiet"],
+    ),
+    "serve_bad_endpoint": Case(
+        lambda d: None,
+        None,
+        r"zenoh\.listen \['bogus'\]: Endpoints must be of the form",
+        args=lambda d: ["serve", "router", "--listen", "bogus"],
+        only_subprocess=True,  # serve sets up the process's logging
+    ),
+    # -------------------------------------------------------------------- edgerecon demo
+    "demo_more_edges_than_frames": Case(
+        lambda d: None,
+        None,
+        r"10 frame\(s\) cannot be split over 16 edges",
+        args=lambda d: ["demo", "--frames", "10", "--edges", "16", "--out", str(d / "demo"), "--quiet"],
+    ),
+    "demo_unknown_preset": Case(
+        lambda d: None,
+        None,
+        r"bogus",  # and nothing rendered first: one line only
+        args=lambda d: ["demo", "--preset", "bogus", "--out", str(d / "demo"), "--quiet"],
+    ),
+    "demo_scene_out_of_range": Case(
+        lambda d: None,
+        None,
+        r"invalid scene: laps: ",
+        args=lambda d: ["demo", "--laps", "inf", "--out", str(d / "demo"), "--quiet"],
+    ),
+    # -------------------------------------------------------------------- edgerecon bench
+    "bench_frames_too_few_for_a_later_scenario": Case(
+        lambda d: None,
+        None,
+        r"--frames must be at least 4 for two-edges-one-idle-peer, got 3",  # before any scenario ran
+        args=lambda d: [
+            "bench",
+            "placement",
+            "--scenario",
+            "all",
+            "--frames",
+            "3",
+            "--json",
+            str(d / "p.json"),
+        ],
+    ),
+    "bench_json_folder_missing": Case(
+        lambda d: None,
+        "nodir",
+        r"--json .*folder .*nodir does not exist",
+        args=lambda d: [
+            "bench",
+            "placement",
+            "--scenario",
+            "low-battery",
+            "--json",
+            str(d / "nodir" / "x.json"),
+        ],
+    ),
     # -------------------------------------------------------------------- edgerecon eval
     "eval_missing_dataset": Case(
         shutil.rmtree, "", r"dataset folder not found", args=lambda d: _eval(d, d.parent)
@@ -234,6 +336,12 @@ CASES: dict[str, Case] = {
         r"not a PLY file",
         args=_eval,
         subprocess=True,
+    ),
+    "eval_json_folder_missing": Case(
+        _fake_run,
+        "nodir",
+        r"--json .*folder .*nodir does not exist",
+        args=lambda d: [*_eval(d), "--json", str(d / "nodir" / "x.json")],
     ),
 }
 
@@ -348,3 +456,36 @@ def test_good_folder_is_accepted(cases_root: Path) -> None:
     src = open_source(str(cases_root / "good"))
     assert len(src) == N_FRAMES
     assert src.frame(N_FRAMES - 1).color.shape == (120, 160, 3)
+
+
+def test_a_run_refused_for_its_settings_leaves_the_last_runs_results_alone(cases_root: Path) -> None:
+    """Every check comes before anything is cleared: a bad edge override, an override for an
+    edge not in the run, or bad edge_frames leaves the previous run's mesh, trajectory, store
+    and logs where they were; a folder a run did not make is never cleared."""
+    from services.config import Settings
+    from services.orchestrator import RunConfigError, run_local
+
+    out = cases_root / "previous-run"
+    (out / "run" / "logs").mkdir(parents=True)
+    (out / "cloud-store").mkdir()
+    for name in ("config.json", "report.json", "mesh.ply", "trajectory.txt", "run/logs/edge0.log"):
+        (out / name).write_text("from the last run\n")
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    bad = [
+        {"edge_overrides": {"edge1": {"params": {"fragment_frames": 2500}}}},
+        {"edge_overrides": {"edge7": {"cpu_share": 0.5}}},
+        {"edge_frames": [3]},
+        {"edges": 9},  # more edges than the six frames
+    ]
+    for run in bad:
+        settings = Settings.model_validate({"run": {"quiet": True, **run}})
+        with pytest.raises(RunConfigError):
+            run_local(settings, str(cases_root / "good"), out)
+        assert sorted(p.relative_to(out) for p in out.rglob("*")) == before, run
+        assert (out / "mesh.ply").read_text() == "from the last run\n"
+    # Not a run's folder (no config.json, no marker): refused, nothing touched.
+    (out / "config.json").unlink()
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    with pytest.raises(RunConfigError, match="not an edgerecon run's output folder"):
+        run_local(Settings.model_validate({"run": {"quiet": True}}), str(cases_root / "good"), out)
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
