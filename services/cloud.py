@@ -746,7 +746,9 @@ class CloudNode(Node):
         ts, poses, ids = self.fusion.trajectory()
         write_tum_trajectory(self.out_dir / "trajectory.txt", ts, poses)
         # Which edge each trajectory row came from (same order), for reports and viewers.
-        (self.out_dir / "trajectory_edges.txt").write_text("".join(f"{e}\n" for e in ids))
+        tmp = self.out_dir / ".trajectory_edges.txt.tmp"
+        tmp.write_text("".join(f"{e}\n" for e in ids))
+        os.replace(tmp, self.out_dir / "trajectory_edges.txt")
         now = time.time()
         n_new = len(self._pending_since)
         worst_ms = max(((now - t) * 1e3 for t in self._pending_since), default=0.0)

@@ -81,7 +81,11 @@ def write_tum_trajectory(path: str | os.PathLike[str], timestamps: np.ndarray, p
         q = _rotation_to_quat_xyzw(P[:, :3, :3])
         for t, T, qq in zip(ts, P, q, strict=True):
             lines.append(f"{t:.6f} " + " ".join(f"{v:.9f}" for v in (*T[:3, 3], *qq)))
-    path.write_text("\n".join(lines) + "\n")
+    # Written whole, then renamed into place: a reader (an evaluation, a viewer) polling the
+    # file while a run rewrites it never sees half of it.
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, path)
     return path
 
 
