@@ -188,13 +188,14 @@ services:
       start_period: 60s
 
   # `docker-compose --profile inspect run --rm zenoh-cli [ARGS]`: the Zenoh CLI on the edge
-  # network; by default it lists every node's status key.
+  # network; by default it prints every node's status, one JSON line each (`--decoder
+  # edgerecon`, edgerecon's zenoh-cli plugin).
   zenoh-cli:
     <<: *edgerecon
     profiles: [inspect]
     restart: "no"
     entrypoint: ["zenoh", "--mode", "client", "--connect", "tcp/router-edge:7447"]
-    command: ["get", "-s", "edgerecon/**/status/**", "--line", "{key}"]
+    command: ["get", "-s", "edgerecon/**/status/**", "--decoder", "edgerecon"]
     networks: [edge-net]
     healthcheck:
       disable: true

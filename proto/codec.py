@@ -441,3 +441,41 @@ def peek_schema(data: bytes | bytearray | memoryview, *, limits: Limits = DEFAUL
     """
     schema, version, _body = _parse(data, limits)
     return schema, version
+
+
+def summarise(data: bytes | bytearray | memoryview, *, limits: Limits = DEFAULT_LIMITS) -> dict[str, Any]:
+    """The envelope as plain data for people (``proto.cli_decoder``): ``schema``, ``v`` and the
+    body, without validating it against a model, each array replaced by ``{"array": dtype,
+    "shape": [...], "wire_bytes": n}`` (from its header; nothing is decompressed) and each
+    binary value by ``{"bytes": n}``. Raises :class:`ProtoError` for what is not an envelope."""
+    schema, version, body = _parse(data, limits)
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, _PendingArray):
+            return _array_summary(v.data)
+        if isinstance(v, bytes | bytearray | memoryview):
+            return {"bytes": len(v)}
+        if isinstance(v, dict):
+            return {str(k): plain(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [plain(x) for x in v]
+        return v
+
+    return {"schema": schema, "v": version, "body": plain(body)}
+
+
+def _array_summary(payload: bytes) -> dict[str, Any]:
+    unpacker = msgpack.Unpacker(
+        raw=False, strict_map_key=True, use_list=True, max_buffer_size=max(len(payload), 1)
+    )
+    try:
+        unpacker.feed(payload)
+        wire, shape, flags = unpacker.unpack()
+    except Exception:
+        return {"array": "unreadable header", "wire_bytes": len(payload)}
+    dtype = WIRE_DTYPES.get(wire) if isinstance(wire, str) else None
+    out: dict[str, Any] = {"array": dtype.name if dtype is not None else str(wire), "shape": shape}
+    out["wire_bytes"] = len(payload)
+    if flags == _FLAG_ZSTD:
+        out["zstd"] = True
+    return out

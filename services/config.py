@@ -55,6 +55,11 @@ class ZenohSection(_Section):
     access_control_edges: list[str] | None = Field(
         None, description="router with mTLS: enforce services.security's access control for these edge ids"
     )
+    adminspace: bool = Field(
+        True,
+        description="a router answers read-only queries on its admin space (zenoh get -s '@/**': "
+        "its sessions, links and metrics)",
+    )
 
     @field_validator("cfg")
     @classmethod

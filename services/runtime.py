@@ -49,6 +49,9 @@ def zenoh_config(z: ZenohSection, node_id: str = "operator", site: str = "local"
     if z.listen:
         put(f"zenoh.listen {z.listen}", "listen/endpoints", json.dumps(z.listen))
     put("zenoh.multicast_scouting", "scouting/multicast/enabled", json.dumps(z.multicast_scouting))
+    if z.mode == "router" and z.adminspace:  # read only: what it routes, never a way to change it
+        put("zenoh.adminspace", "adminspace/enabled", "true")
+        put("zenoh.adminspace", "adminspace/permissions", json.dumps({"read": True, "write": False}))
     extra: list[str] = []
     if z.tls_certs_dir is not None:
         extra += tls_cfg(z.tls_certs_dir, node_id, listen=z.mode == "router")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -75,7 +76,9 @@ def test_nodes_visible_through_zenoh_cli(bench: Bench) -> None:
         f"{z} liveliness get -k 'edgerecon/v1/{SITE}/alive/*' && "
         f"for n in {' '.join(NODES.values())}; do "
         f"{z} get -s edgerecon/v1/{SITE}/status/$n --line 'status {{key}}' || exit 1; done && "
-        f"{z} get -s 'edgerecon/**/status/**' --line 'any {{key}}'"
+        f"{z} get -s 'edgerecon/**/status/**' --line 'any {{key}}' && "
+        f"{z} get -s 'edgerecon/**/status/**' --decoder edgerecon --line 'json {{value}}' && "
+        f"{z} get -s '@/**' --line 'admin {{key}}'"
     )
     out = bench.compose(
         "--profile", "inspect", "run", "--rm", "-T", "--entrypoint", "sh", "zenoh-cli", "-c", script,
@@ -86,6 +89,12 @@ def test_nodes_visible_through_zenoh_cli(bench: Bench) -> None:
         assert any(f'"edgerecon/v1/{SITE}/alive/{node_id}"' in line for line in alive), (node_id, out)
         assert f"status edgerecon/v1/{SITE}/status/{node_id}" in out.splitlines(), (node_id, out)
     assert any(line.startswith("any edgerecon/") for line in out.splitlines()), out
+    # edgerecon's decoder plugin (installed with the package) prints each status as JSON.
+    decoded = [json.loads(line[5:]) for line in out.splitlines() if line.startswith("json ")]
+    assert {m["body"]["node_id"] for m in decoded} >= set(NODES.values()), out
+    assert all(m["schema"] == "edgerecon.NodeStatus" for m in decoded), out
+    # The routers answer on their admin space (zenoh.adminspace, read only).
+    assert any(re.fullmatch(r"admin @/[0-9a-f]+/router", line) for line in out.splitlines()), out
 
 
 SINK = """
