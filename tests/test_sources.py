@@ -408,6 +408,20 @@ def test_groundtruth_interpolation_and_gaps(tum_folder: tuple[Path, list[RGBDFra
     assert len(src.ground_truth()[0]) == 5
 
 
+def test_groundtruth_that_matches_no_frame_is_said(
+    tum_folder: tuple[Path, list[RGBDFrame]], tmp_path: Path
+) -> None:
+    # A groundtruth.txt of another recording (its clock 1000 s later): the folder still opens,
+    # with a warning that names the file and both time spans, not silently without ground truth.
+    folder = _copy(tum_folder[0], tmp_path)
+    write_tum_trajectory(folder / "groundtruth.txt", np.array([1000.0, 1000.1]), np.stack([np.eye(4)] * 2))
+    with pytest.warns(
+        UserWarning, match=r"groundtruth\.txt: no frame has a ground-truth pose .*1000\.000\.\.1000\.100 s"
+    ):
+        src = TumFolderSource(folder)
+    assert src.frame(0).T_world_cam_gt is None
+
+
 def test_trajectory_round_trip_and_errors(tmp_path: Path) -> None:
     from scipy.spatial.transform import Rotation
 

@@ -369,6 +369,14 @@ class TumFolderSource(FrameSource):
             self._gt: dict[int, np.ndarray] = {
                 int(i): T for i, T in zip(sel, poses, strict=True) if T is not None
             }
+            if len(sel) and not self._gt:
+                span = f"{gt_ts.min():.3f}..{gt_ts.max():.3f} s" if len(gt_ts) else "no rows"
+                warnings.warn(
+                    f"{self.groundtruth_path}: no frame has a ground-truth pose within {max_dt_s} s "
+                    f"(it covers {span}, the frames {ts_all[sel].min():.3f}..{ts_all[sel].max():.3f} s): "
+                    "scored without ground truth",
+                    stacklevel=2,
+                )
         else:
             self._gt = {}
         diffs = np.diff(ts_all)
