@@ -56,15 +56,20 @@ def _settings(config: Path | None, overrides: dict[str, Any]):
 
 
 def _writable_file(path: Path | None, what: str = "--json") -> None:
-    """Fail before any work if ``path`` cannot be written: its folder must exist (and be a
-    folder, writable) and the path itself must not be a folder."""
+    """Fail before any work if ``path`` cannot be written: not a folder, writable if it exists,
+    and its nearest existing folder writable (the folders missing below it are made when the
+    file is written)."""
     if path is None:
         return
-    parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
         _fail(f"{what} {path}: is a folder, not a file")
+    if path.exists() and not os.access(path, os.W_OK):
+        _fail(f"{what} {path}: the file is not writable")
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
     if not parent.is_dir():
-        _fail(f"{what} {path}: folder {parent} does not exist")
+        _fail(f"{what} {path}: {parent} is a file, not a folder")
     if not os.access(parent, os.W_OK | os.X_OK):
         _fail(f"{what} {path}: folder {parent} is not writable")
 
@@ -128,17 +133,17 @@ def demo(
 
     from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
     from edge_node.sources.tum import write_tum_folder
-    from services.orchestrator import check_output_dir, edge_parts
+    from services.orchestrator import check_output_dir, check_run_settings
 
     settings = _settings(config, {"run": {"quiet": True}} if quiet else {})
     n_edges = edges or settings.run.edges
     try:
         cfg = SyntheticConfig.from_preset(preset, frames=frames, laps=laps)
-        edge_parts(frames, n_edges, settings.run.edge_frames)
+        check_run_settings(settings, frames, n_edges)
         check_output_dir(out)
     except ValidationError as e:
         _fail(f"invalid scene: {_validation_line(e)}")
-    except ValueError as e:  # an unknown preset; more edges than frames; an unusable --out
+    except ValueError as e:  # an unknown preset; the run's settings (RunConfigError); --out
         _fail(str(e))
     scene_dir = out / "scene"
     console.print(f"rendering synthetic scene '{preset}' ({frames} frames) to {scene_dir}")
@@ -224,8 +229,11 @@ def serve(
 
     from services.runtime import ZenohConfigError, zenoh_config, zenoh_error_text
 
-    try:  # a bad endpoint or zenoh.cfg entry: one line now, not a traceback from the node
-        zenoh_config(settings.zenoh, ident, settings.site)
+    # The zenoh settings the node will open with (a router always runs as one): a bad endpoint
+    # or zenoh.cfg entry is one line now, not a traceback from the node.
+    zs = settings.zenoh.model_copy(update={"mode": "router"}) if role is Role.router else settings.zenoh
+    try:
+        zenoh_config(zs, ident, settings.site)
     except ZenohConfigError as e:
         _fail(str(e))
     if role is Role.router:
@@ -251,7 +259,7 @@ def serve(
     try:
         rc = node.run()
     except zenoh.ZError as e:  # a router or peer that cannot open (an address in use, say)
-        _fail(f"zenoh {settings.zenoh.mode} cannot open: {zenoh_error_text(e)}")
+        _fail(f"zenoh {zs.mode} cannot open: {zenoh_error_text(e)}")
     raise typer.Exit(rc)
 
 
@@ -315,6 +323,7 @@ def eval_cmd(
     print(text)
     if json_out:
         try:
+            json_out.parent.mkdir(parents=True, exist_ok=True)
             json_out.write_text(text + "\n")
         except OSError as e:
             _fail(f"--json {json_out}: {e.strerror or e} (the figures are printed above)")
@@ -441,11 +450,12 @@ def _bench(fn, json_out: Path) -> None:
     from pydantic import ValidationError
 
     from edge_node.sources import SourceError
+    from services.orchestrator import RunConfigError
 
     _writable_file(json_out)
     try:
         fn()
-    except (SourceError, OSError) as e:
+    except (SourceError, RunConfigError, OSError) as e:
         _fail(str(e))
     except ValidationError as e:
         _fail(f"invalid configuration: {_validation_line(e)}")

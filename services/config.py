@@ -58,7 +58,7 @@ class ZenohSection(_Section):
     adminspace: bool = Field(
         True,
         description="a router answers read-only queries on its admin space (zenoh get -s '@/**': "
-        "its sessions, links and metrics)",
+        "its sessions, links and metrics); with zenoh.config_file, the file decides",
     )
 
     @field_validator("cfg")

@@ -225,20 +225,32 @@ def stale_outputs(out_dir: Path) -> tuple[Path, ...]:
 
 def check_output_dir(out_dir: Path) -> list[Path]:
     """Refuse an ``out_dir`` a run cannot use: a file, or a folder that holds what a run would
-    remove (:func:`stale_outputs`) but was not made by a run (no ``config.json``, no
-    ``RUN_MARKER``). Returns the stale paths there; changes nothing."""
+    remove (:func:`stale_outputs`) but was not made by a run (no ``RUN_MARKER``, no edgerecon
+    ``config.json``). Returns the stale paths there; changes nothing."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise RunConfigError(f"{out_dir}: the output path is a file, not a folder")
     there = [p for p in stale_outputs(out_dir) if p.exists() or p.is_symlink()]
-    ours = (out_dir / "config.json").is_file() or (out_dir / RUN_MARKER).is_file()
-    if there and not ours:
+    if there and not _made_by_a_run(out_dir):
         names = ", ".join(p.name for p in there)
         raise RunConfigError(
-            f"{out_dir}: holds {names} but no config.json, so it is not an edgerecon run's output "
-            "folder: refusing to delete them (choose another --out, or remove them yourself)"
+            f"{out_dir}: holds {names} but neither {RUN_MARKER} nor an edgerecon config.json, so it "
+            "is not an edgerecon run's output folder: refusing to delete them (choose another --out, "
+            "or remove them yourself)"
         )
     return there
+
+
+def _made_by_a_run(out_dir: Path) -> bool:
+    """The marker a run writes first, or (a folder from before the marker) the config.json a
+    run writes: a JSON object with edgerecon's sections."""
+    if (out_dir / RUN_MARKER).is_file():
+        return True
+    try:
+        cfg = json.loads((out_dir / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(cfg, dict) and {"run", "edge", "cloud", "scheduler"} <= set(cfg)
 
 
 def _clear_output(out_dir: Path) -> None:
@@ -254,6 +266,35 @@ def _clear_output(out_dir: Path) -> None:
             shutil.rmtree(p)
         else:
             p.unlink()
+
+
+def check_run_settings(
+    settings: Settings, n_frames: int, n_edges: int, dataset: str = "synthetic"
+) -> list[tuple[int, int]]:
+    """Everything about a local run's settings that can be checked before anything is cleared,
+    rendered or started; returns each edge's part of the sequence. :class:`RunConfigError`
+    names what cannot work: the parts (``run.edge_frames``), an ``run.edge_overrides`` entry
+    for an edge not in the run or that leaves an edge unusable, the zenoh settings
+    (``zenoh.cfg``, ``zenoh.config_file``) as the run's nodes would open with them."""
+    parts = edge_parts(n_frames, n_edges, settings.run.edge_frames)
+    edge_ids = [f"edge{i}" for i in range(n_edges)]
+    unknown = sorted(set(settings.run.edge_overrides) - set(edge_ids))
+    if unknown:
+        raise RunConfigError(
+            f"run.edge_overrides names {', '.join(unknown)}, not in this run (edges: {', '.join(edge_ids)})"
+        )
+    for eid, (a, b) in zip(edge_ids, parts, strict=True):
+        edge_settings(settings, eid, dataset, a, b)
+    endpoint = f"{'tls' if settings.run.tls else 'tcp'}/127.0.0.1:7447"
+    for mode in ("client", "router"):
+        z = settings.zenoh.model_copy(
+            update={"mode": mode, "connect": [] if mode == "router" else [endpoint], "listen": []}
+        )
+        try:
+            zenoh_config(z)
+        except ZenohConfigError as e:
+            raise RunConfigError(str(e)) from None
+    return parts
 
 
 NO_SHEDDING_DEPTH = 1_000_000  # a backlog no run reaches: load shedding off
@@ -274,25 +315,10 @@ def run_local(
     out_dir = Path(out_dir)
     source = open_source(recording_of(dataset))
     n_frames = len(source)
-    parts = edge_parts(n_frames, n_edges, settings.run.edge_frames)
+    parts = check_run_settings(settings, n_frames, n_edges, str(dataset))
     edge_ids = [f"edge{i}" for i in range(n_edges)]
-    unknown = sorted(set(settings.run.edge_overrides) - set(edge_ids))
-    if unknown:
-        raise RunConfigError(
-            f"run.edge_overrides names {', '.join(unknown)}, not in this run (edges: {', '.join(edge_ids)})"
-        )
-    # Every edge's settings, checked before anything is cleared or started (an override can
-    # make one unusable); made again below with the run's paths, keys and certificates.
-    for eid, (a, b) in zip(edge_ids, parts, strict=True):
-        edge_settings(settings, eid, str(dataset), a, b)
     port = settings.run.port or free_port()
     endpoint = f"{'tls' if settings.run.tls else 'tcp'}/127.0.0.1:{port}"
-    try:  # the nodes' zenoh settings (zenoh.cfg, zenoh.config_file) as the run gives them
-        zenoh_config(
-            settings.zenoh.model_copy(update={"mode": "client", "connect": [endpoint], "listen": []})
-        )
-    except ZenohConfigError as e:
-        raise RunConfigError(str(e)) from None
     work = out_dir / "run"
     store = out_dir / "cloud-store"
     _clear_output(out_dir)

@@ -49,7 +49,8 @@ def zenoh_config(z: ZenohSection, node_id: str = "operator", site: str = "local"
     if z.listen:
         put(f"zenoh.listen {z.listen}", "listen/endpoints", json.dumps(z.listen))
     put("zenoh.multicast_scouting", "scouting/multicast/enabled", json.dumps(z.multicast_scouting))
-    if z.mode == "router" and z.adminspace:  # read only: what it routes, never a way to change it
+    # Read only: what it routes, never a way to change it; a zenoh.config_file decides itself.
+    if z.mode == "router" and z.adminspace and z.config_file is None:
         put("zenoh.adminspace", "adminspace/enabled", "true")
         put("zenoh.adminspace", "adminspace/permissions", json.dumps({"read": True, "write": False}))
     extra: list[str] = []
@@ -57,7 +58,10 @@ def zenoh_config(z: ZenohSection, node_id: str = "operator", site: str = "local"
         extra += tls_cfg(z.tls_certs_dir, node_id, listen=z.mode == "router")
         if z.mode == "router" and z.access_control_edges is not None:
             extra += access_control_cfg(z.access_control_edges, site)
-    for item in [*extra, *z.cfg]:
+    for item in extra:
+        key, value = item.split(":", 1)
+        put(f"zenoh {key} (from zenoh.tls_certs_dir / access_control_edges)", key, value)
+    for item in z.cfg:
         key, value = item.split(":", 1)
         put(f"zenoh.cfg entry {item!r}", key, value)
     return conf

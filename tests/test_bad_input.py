@@ -255,7 +255,8 @@ CASES: dict[str, Case] = {
     "out_not_made_by_a_run": Case(
         lambda d: (d / "out" / "run").mkdir(parents=True),
         "out",
-        r"holds run but no config\.json, so it is not an edgerecon run's output folder: refusing",
+        r"holds run but neither \.edgerecon-run nor an edgerecon config\.json, so it is not an edgerecon "
+        r"run's output folder: refusing",
         args=lambda d: [*_run(d)[:-3], "--out", str(d / "out"), "--quiet"],
     ),
     "serve_bad_endpoint": Case(
@@ -275,7 +276,7 @@ CASES: dict[str, Case] = {
     "demo_unknown_preset": Case(
         lambda d: None,
         None,
-        r"bogus",  # and nothing rendered first: one line only
+        r"unknown synthetic preset 'bogus'; presets: room",  # and nothing rendered first: one line
         args=lambda d: ["demo", "--preset", "bogus", "--out", str(d / "demo"), "--quiet"],
     ),
     "demo_scene_out_of_range": Case(
@@ -300,17 +301,13 @@ CASES: dict[str, Case] = {
             str(d / "p.json"),
         ],
     ),
-    "bench_json_folder_missing": Case(
-        lambda d: None,
-        "nodir",
-        r"--json .*folder .*nodir does not exist",
+    "bench_json_under_a_file": Case(
+        lambda d: (d / "afile").write_text("a file\n"),
+        "afile",
+        r"--json .*afile is a file, not a folder",  # before the bench starts (folders missing are made)
         args=lambda d: [
-            "bench",
-            "placement",
-            "--scenario",
-            "low-battery",
-            "--json",
-            str(d / "nodir" / "x.json"),
+            *["bench", "placement", "--scenario", "low-battery"],
+            *["--json", str(d / "afile" / "sub" / "x.json")],
         ],
     ),
     # -------------------------------------------------------------------- edgerecon eval
@@ -337,11 +334,11 @@ CASES: dict[str, Case] = {
         args=_eval,
         subprocess=True,
     ),
-    "eval_json_folder_missing": Case(
-        _fake_run,
-        "nodir",
-        r"--json .*folder .*nodir does not exist",
-        args=lambda d: [*_eval(d), "--json", str(d / "nodir" / "x.json")],
+    "eval_json_under_a_file": Case(
+        lambda d: (_fake_run(d), (d / "afile").write_text("a file\n")),
+        "afile",
+        r"--json .*afile is a file, not a folder",
+        args=lambda d: [*_eval(d), "--json", str(d / "afile" / "x.json")],
     ),
 }
 
@@ -472,13 +469,14 @@ def test_a_run_refused_for_its_settings_leaves_the_last_runs_results_alone(cases
         (out / name).write_text("from the last run\n")
     before = sorted(p.relative_to(out) for p in out.rglob("*"))
     bad = [
-        {"edge_overrides": {"edge1": {"params": {"fragment_frames": 2500}}}},
-        {"edge_overrides": {"edge7": {"cpu_share": 0.5}}},
-        {"edge_frames": [3]},
-        {"edges": 9},  # more edges than the six frames
+        ({"edge_overrides": {"edge1": {"params": {"fragment_frames": 2500}}}}, {}),
+        ({"edge_overrides": {"edge7": {"cpu_share": 0.5}}}, {}),
+        ({"edge_frames": [3]}, {}),
+        ({"edges": 9}, {}),  # more edges than the six frames
+        ({}, {"zenoh": {"cfg": ["no/such/key:1"]}}),
     ]
-    for run in bad:
-        settings = Settings.model_validate({"run": {"quiet": True, **run}})
+    for run, other in bad:
+        settings = Settings.model_validate({"run": {"quiet": True, **run}, **other})
         with pytest.raises(RunConfigError):
             run_local(settings, str(cases_root / "good"), out)
         assert sorted(p.relative_to(out) for p in out.rglob("*")) == before, run
@@ -486,6 +484,42 @@ def test_a_run_refused_for_its_settings_leaves_the_last_runs_results_alone(cases
     # Not a run's folder (no config.json, no marker): refused, nothing touched.
     (out / "config.json").unlink()
     before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    (out / "config.json").write_text('{"run": {}}')  # someone else's config.json
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
     with pytest.raises(RunConfigError, match="not an edgerecon run's output folder"):
         run_local(Settings.model_validate({"run": {"quiet": True}}), str(cases_root / "good"), out)
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+
+
+def test_a_router_that_cannot_listen_says_so_in_one_line() -> None:
+    """The port is taken: exit 2 and one line naming the router and zenoh's reason."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        proc = subprocess.run(
+            [*CLI, "serve", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+            capture_output=True,
+            text=True,
+            timeout=90,
+            cwd=REPO,
+            env=_clean_env(),
+        )
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert re.match(r"error: zenoh router cannot open: .*Address already in use", lines[0]), lines[0]
+
+
+def test_json_paths_are_checked_before_the_work_and_missing_folders_are_fine(tmp_path: Path) -> None:
+    import typer
+
+    from services.cli import _writable_file
+
+    _writable_file(tmp_path / "new" / "deeper" / "x.json")  # made when written: accepted
+    (tmp_path / "f").write_text("x")
+    for bad in (tmp_path, tmp_path / "f" / "x.json"):
+        with pytest.raises(typer.Exit):
+            _writable_file(bad)

@@ -369,7 +369,7 @@ class TumFolderSource(FrameSource):
             self._gt: dict[int, np.ndarray] = {
                 int(i): T for i, T in zip(sel, poses, strict=True) if T is not None
             }
-            if len(sel) and not self._gt:
+            if len(sel) == len(ts_all) and not self._gt:  # the whole sequence (a part may have none)
                 span = f"{gt_ts.min():.3f}..{gt_ts.max():.3f} s" if len(gt_ts) else "no rows"
                 warnings.warn(
                     f"{self.groundtruth_path}: no frame has a ground-truth pose within {max_dt_s} s "
