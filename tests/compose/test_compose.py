@@ -75,9 +75,10 @@ def test_nodes_visible_through_zenoh_cli(bench: Bench) -> None:
     script = (
         f"{z} liveliness get -k 'edgerecon/v1/{SITE}/alive/*' && "
         f"for n in {' '.join(NODES.values())}; do "
-        f"{z} get -s edgerecon/v1/{SITE}/status/$n --line 'status {{key}}' || exit 1; done && "
+        f"{z} get -s edgerecon/v1/{SITE}/status/$n --line 'status {{key}}' || exit 1; "
+        f"{z} get -s edgerecon/v1/{SITE}/status/$n --decoder edgerecon --line 'json {{value}}' || exit 1; "
+        "done && "
         f"{z} get -s 'edgerecon/**/status/**' --line 'any {{key}}' && "
-        f"{z} get -s 'edgerecon/**/status/**' --decoder edgerecon --line 'json {{value}}' && "
         f"{z} get -s '@/**' --line 'admin {{key}}'"
     )
     out = bench.compose(
