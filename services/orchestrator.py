@@ -55,7 +55,7 @@ def free_port() -> int:
 def split_frames(n_frames: int, n_edges: int) -> list[tuple[int, int]]:
     """Contiguous, near-equal parts of a sequence, one per edge."""
     if n_edges > n_frames:
-        raise ValueError(f"{n_edges} edges but only {n_frames} frames")
+        raise RunConfigError(f"{n_frames} frame(s) cannot be split over {n_edges} edges")
     bounds = np.linspace(0, n_frames, n_edges + 1).round().astype(int)
     return [(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
 
@@ -64,8 +64,6 @@ def edge_parts(n_frames: int, n_edges: int, edge_frames: list[int] | None) -> li
     """Each edge's ``[start, stop)`` of the sequence: even parts, or ``edge_frames`` counts in order
     (0: an idle edge, ``(start, start)``, that only serves peers)."""
     if edge_frames is None:
-        if n_edges > n_frames:
-            raise RunConfigError(f"{n_frames} frame(s) cannot be split over {n_edges} edges")
         return split_frames(n_frames, n_edges)
     if len(edge_frames) != n_edges or any(n < 0 for n in edge_frames):
         raise RunConfigError(f"run.edge_frames must give {n_edges} counts >= 0, got {edge_frames}")
