@@ -110,8 +110,7 @@ class SchedulerNode(Node):
         self.placements: dict[str, str] = {}
         self.changes = 0
         self.nodes_lost = 0
-        # Per node: our clock less its own (the smallest arrival - stamp of its last samples).
-        self.clock_offset_s: dict[str, float] = {}
+        # Per node: its last samples' arrival - stamp; our clock less its own is their minimum.
         self._clock_samples: dict[str, deque[float]] = {}
         self._last_mapped_s: dict[str, float] = {}  # each node's latest sample, on our clock
         self._clock_warned: set[str] = set()  # named in the log (again after it was lost)
@@ -146,7 +145,6 @@ class SchedulerNode(Node):
             window.append(received_s - stamp_s)
             offset_s = received_s - stamp_s
         self._last_mapped_s[node_id] = stamp_s + offset_s
-        self.clock_offset_s[node_id] = offset_s
         if abs(offset_s) > CLOCK_WARN_S and node_id not in self._clock_warned:
             self._clock_warned.add(node_id)
             self.log.warning(
@@ -318,7 +316,6 @@ class SchedulerNode(Node):
             self._unmeasured.pop(node_id, None)
             self._clock_samples.pop(node_id, None)  # a restarted node's clock is measured anew
             self._last_mapped_s.pop(node_id, None)
-            self.clock_offset_s.pop(node_id, None)
             self._clock_warned.discard(node_id)
             self._refresh_priors()
         if known:
@@ -465,6 +462,8 @@ class SchedulerNode(Node):
         sub.undeclare()
 
     def stats(self) -> dict[str, Any]:
+        with self._lock:
+            clock_offset_s = {node: min(w) for node, w in self._clock_samples.items() if w}
         return {
             "telemetry_received": self.telemetry_received,
             "telemetry_rejected": self.telemetry_rejected,
@@ -479,5 +478,5 @@ class SchedulerNode(Node):
             "dvfs": dict(self.dvfs),
             # Each node's clock offset: our clock less its own, the smallest arrival - stamp of
             # its last telemetry samples (so the least transit); its telemetry is re-timed by it.
-            "telemetry_clock_offset_s": dict(self.clock_offset_s),
+            "telemetry_clock_offset_s": clock_offset_s,
         }
