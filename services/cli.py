@@ -122,7 +122,7 @@ def demo(
     frames: Annotated[int, typer.Option(help="frames to render", min=10)] = 240,
     laps: Annotated[float, typer.Option(help="times the camera circles the room", min=0.1)] = 2.0,
     edges: Annotated[
-        int | None, typer.Option(help="edge processes [default: run.edges, 2]", min=1, max=16)
+        int | None, typer.Option(help="edge processes [default: run.edges, 2]", min=1, max=64)
     ] = None,
     preset: Annotated[str, typer.Option(help="synthetic scene preset")] = "room",
     config: ConfigOpt = None,

@@ -270,8 +270,9 @@ CASES: dict[str, Case] = {
     "demo_more_edges_than_frames": Case(
         lambda d: None,
         None,
-        r"10 frame\(s\) cannot be split over 16 edges",
-        args=lambda d: ["demo", "--frames", "10", "--edges", "16", "--out", str(d / "demo"), "--quiet"],
+        # 20: more than demo's old cap of 16 (run.edges allows 64), so the frames are what is refused
+        r"10 frame\(s\) cannot be split over 20 edges",
+        args=lambda d: ["demo", "--frames", "10", "--edges", "20", "--out", str(d / "demo"), "--quiet"],
     ),
     "demo_unknown_preset": Case(
         lambda d: None,
