@@ -373,7 +373,11 @@ class CloudFusion:
         grid = (float(frag.voxel_size_m), int(frag.block_resolution), float(frag.sdf_trunc_m))
         if self._grid is None:
             self._grid = grid
-            self.world = self._new_grid()
+            try:
+                self.world = self._new_grid()
+            except Exception:  # a grid that cannot be made is not the world's
+                self._grid = None
+                raise
         elif not np.allclose(grid, self._grid):
             raise ValueError(
                 f"fragment {frag.edge_id}/{frag.seq} has grid {grid} but the world grid is {self._grid}"
@@ -405,6 +409,22 @@ class CloudFusion:
             keypoints=FragmentKeypoints.from_fragment(frag),
         )
         em.fragments[frag.seq] = rec
+        t0 = time.perf_counter()
+        try:
+            if em.joined:
+                self._fuse_world(em, rec)
+            else:
+                if em.local is None:
+                    em.local = self._new_grid()
+                em.local.fuse(rec.blocks, rec.T_edge_frag)
+        except Exception:
+            # Not fused (blocks posed beyond the grid's coordinates, say): not in the map's
+            # bookkeeping either, so that its frames stay out of the trajectory. (Fused into the
+            # world, where the graph step after it failed: it stays.)
+            if rec.T_fused is None:
+                self._forget(em, frag.seq)
+            raise
+        self.fragments_received += 1
         if frag.final:
             em.final_seq = frag.seq
             em.frames_total = frag.frames_total
@@ -412,21 +432,21 @@ class CloudFusion:
             # The stream goes on past its end: a camera's edge started again under the same id
             # (it numbers on after the stored fragments); complete again at its next final.
             em.final_seq = em.frames_total = None
-        self.fragments_received += 1
-        t0 = time.perf_counter()
-        if em.joined:
-            self._fuse_world(em, rec)
-        else:
-            if em.local is None:
-                em.local = self._new_grid()
-            em.local.fuse(rec.blocks, rec.T_edge_frag)
-            if self.params.loop_closure and self.params.join_by_loop:
-                self._index(rec)
-                self._join_by_loop(rec)
+        if not em.joined and self.params.loop_closure and self.params.join_by_loop:
+            self._index(rec)
+            self._join_by_loop(rec)
         self.fuse_ms.append((time.perf_counter() - t0) * 1e3)
         if self._held and not self._resolving:  # fragments that waited for this one
             self.resolve_held()
         return True
+
+    def _forget(self, em: EdgeMap, seq: int) -> None:
+        """Undo the bookkeeping of fragment ``seq`` of ``em`` whose fusion failed."""
+        em.fragments.pop(seq, None)
+        if not em.fragments and self.edges.get(em.edge_id) is em:
+            del self.edges[em.edge_id]
+            if self.anchor == em.edge_id:
+                self.anchor = None
 
     def mark_end(self, edge_id: str, final_seq: int, frames_total: int | None) -> bool:
         """An edge's stream ended though the fragment stored under its final seq did not say so:

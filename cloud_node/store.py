@@ -51,26 +51,50 @@ class FragmentStore:
             ).fetchone()
         return row is not None
 
-    def get(self, edge_id: str, seq: int) -> bytes | None:
-        """The stored payload of ``(edge_id, seq)``, or None."""
+    def _column(self, column: str, edge_id: str, seq: int) -> object | None:
         with self._lock:
             row = self._db.execute(
-                "SELECT payload FROM fragments WHERE edge_id=? AND seq=?", (edge_id, int(seq))
+                f"SELECT {column} FROM fragments WHERE edge_id=? AND seq=?", (edge_id, int(seq))
             ).fetchone()
-        return None if row is None else bytes(row[0])
+        return None if row is None else row[0]
+
+    def get(self, edge_id: str, seq: int) -> bytes | None:
+        """The stored payload of ``(edge_id, seq)``, or None."""
+        payload = self._column("payload", edge_id, seq)
+        return None if payload is None else bytes(payload)  # type: ignore[arg-type]
 
     def count(self) -> int:
         with self._lock:
             return int(self._db.execute("SELECT COUNT(*) FROM fragments").fetchone()[0])
 
-    def iter_all(self) -> Iterator[tuple[str, int, bytes]]:
-        """Every stored fragment in arrival order (for a restart)."""
+    def keys(self) -> list[tuple[str, int]]:
+        """Every stored ``(edge_id, seq)``, from the primary key's index alone (no payload page
+        is read, so a damaged one does not hide the others)."""
         with self._lock:
-            rows = self._db.execute(
-                "SELECT edge_id, seq, payload FROM fragments ORDER BY received_unix_s, edge_id, seq"
-            ).fetchall()
-        for edge_id, seq, payload in rows:
-            yield str(edge_id), int(seq), bytes(payload)
+            rows = self._db.execute("SELECT edge_id, seq FROM fragments").fetchall()
+        return [(str(e), int(s)) for e, s in rows]
+
+    def get_received(self, edge_id: str, seq: int) -> float | None:
+        """When ``(edge_id, seq)`` was stored (Unix seconds), or None."""
+        t = self._column("received_unix_s", edge_id, seq)
+        return None if t is None else float(t)  # type: ignore[arg-type]
+
+    def arrival_order(
+        self, keys: list[tuple[str, int]]
+    ) -> tuple[list[tuple[str, int, float]], list[tuple[str, int, str]]]:
+        """``keys`` in the order they were stored, and those whose row cannot be read (with why)."""
+        ok: list[tuple[str, int, float]] = []
+        bad: list[tuple[str, int, str]] = []
+        for edge_id, seq in keys:
+            try:
+                t = self.get_received(edge_id, seq)
+            except sqlite3.DatabaseError as e:
+                bad.append((edge_id, seq, str(e)))
+                continue
+            if t is not None:
+                ok.append((edge_id, seq, t))
+        ok.sort(key=lambda k: (k[2], k[0], k[1]))
+        return ok, bad
 
     def put_end(self, edge_id: str, final_seq: int, frames_total: int | None) -> bool:
         """Record where ``edge_id``'s stream ends, durably; False when an end is already recorded."""

@@ -40,8 +40,8 @@ def validate_segment(value: str, what: str = "id") -> str:
 
 
 def _seq(seq: int) -> str:
-    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
-        raise BadKey(f"seq must be an int >= 0, got {seq!r}")
+    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq <= MAX_SEQ:
+        raise BadKey(f"seq must be an int in [0, {MAX_SEQ}], got {seq!r}")
     return str(seq)
 
 
@@ -192,6 +192,9 @@ class Keys:
         return f"{self.prefix}/control/{validate_segment(node_id, 'node_id')}/*"
 
 
+MAX_SEQ = 2**63 - 1  # the largest seq (and frame index) a message may carry: SQLite's INTEGER
+
+
 def _split(key: str) -> list[str]:
     if not isinstance(key, str):
         raise BadKey(f"key must be a str, got {type(key).__name__}")
@@ -210,7 +213,7 @@ def parse_fragment_key(key: str) -> tuple[str, str, int]:
     edge_id = validate_segment(parts[4], "edge_id")
     if _SEQ.fullmatch(parts[6]) is None:
         raise BadKey(f"fragment key {key!r} has seq {parts[6]!r}, not a canonical non-negative integer")
-    return parts[2], edge_id, int(parts[6])
+    return parts[2], edge_id, _parsed_seq(parts[6], key)
 
 
 def parse_relay_fragment_key(key: str) -> tuple[str, str, str, int]:
@@ -227,7 +230,15 @@ def parse_relay_fragment_key(key: str) -> tuple[str, str, str, int]:
         raise BadKey(
             f"relayed fragment key {key!r} has seq {parts[8]!r}, not a canonical non-negative integer"
         )
-    return parts[2], peer_id, origin_id, int(parts[8])
+    return parts[2], peer_id, origin_id, _parsed_seq(parts[8], key)
+
+
+def _parsed_seq(text: str, key: str) -> int:
+    """A key's canonical seq as an int, below ``MAX_SEQ`` (the store's signed 64-bit keys)."""
+    seq = int(text)
+    if seq > MAX_SEQ:
+        raise BadKey(f"key {key!r} has seq {seq}, above the largest one stored ({MAX_SEQ})")
+    return seq
 
 
 def node_id_from_key(key: str) -> str:

@@ -17,6 +17,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validat
 from pydantic_core import PydanticCustomError
 
 from proto.arrays import ARRAY_ERROR_TYPE, Array
+from proto.keys import MAX_SEQ
 
 __all__ = [
     "ID_PATTERN",
@@ -51,7 +52,9 @@ Identifier = Annotated[str, Field(pattern=ID_PATTERN)]
 Placement = Annotated[str, Field(pattern=PLACEMENT_PATTERN)]
 Role = Literal["edge", "cloud", "scheduler", "router", "worker"]
 
-NonNegInt = Annotated[int, Field(ge=0)]
+# Bounded by MAX_SEQ: seqs and counts are stored as SQLite's signed 64-bit INTEGER, and a
+# larger one (msgpack carries up to 2**64 - 1) would fail there, not at decode.
+NonNegInt = Annotated[int, Field(ge=0, le=MAX_SEQ)]
 PosFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
 
@@ -84,6 +87,11 @@ def is_rigid(T: np.ndarray, atol: float = _RIGID_ATOL) -> np.ndarray:
     ortho_ok = np.all(np.abs(np.einsum("...ij,...kj->...ik", R, R) - eye) <= atol, axis=(-2, -1))
     det_ok = np.abs(np.linalg.det(R) - 1.0) <= atol
     return last_ok & ortho_ok & det_ok
+
+
+# A fragment or camera this far from its edge's origin is a broken pose, not a map (a fragment
+# so placed could not be fused: block coordinates run out first at small voxels).
+MAX_TRANSLATION_M = 1e5
 
 
 def _array_mismatch(detail: str) -> PydanticCustomError:
@@ -386,6 +394,14 @@ class Fragment(Message):
         if not rigid.all():
             bad = np.flatnonzero(~rigid)
             raise _not_rigid(f"T_frag_cam is not rigid at frame positions {bad[:8].tolist()}")
+        for name in ("T_edge_frag", "T_frag_cam"):
+            far = float(np.abs(getattr(self, name)[..., :3, 3]).max())
+            if far > MAX_TRANSLATION_M:
+                raise _not_rigid(f"{name} translates by {far:.3g} m, beyond {MAX_TRANSLATION_M:g} m")
+        if self.sdf_trunc_m < self.voxel_size_m:
+            raise ValueError(
+                f"sdf_trunc_m ({self.sdf_trunc_m}) must be at least one voxel ({self.voxel_size_m})"
+            )
 
         if self.frames_total is not None and not self.final:
             raise ValueError("frames_total is only set on the final fragment (final=True)")

@@ -116,6 +116,9 @@ class CloudNode(Node):
         self.rejected = 0
         self.duplicates = 0
         self.store_errors = 0  # received fragments the store failed to take (never acked)
+        self.store_corrupt = 0  # stored fragments a restart could not read, decode or fuse (skipped)
+        self.not_fused = 0  # stored (and acked) fragments whose fusion failed (logged)
+        self.last_not_fused_reason = ""
         self.store_read_errors = 0  # failed reads of backlogged fragments (each retried)
         self.fragments_unread = 0  # backlogged fragments given up after READ_RETRY_S (still stored)
         self._read_tries: dict[tuple[str, int], int] = {}
@@ -135,6 +138,7 @@ class CloudNode(Node):
         # and each stream end the store holds: the answer to an edge that starts again.
         self._heads: dict[str, dict[int, tuple[int, np.ndarray, bool, float]]] = {}
         self._stored_ends: dict[str, int] = {}
+        self._grid: tuple[float, int, float] | None = None  # see _take_grid
         self.device = load_profile(cs.profile)
         # Frames offloaded by edges: tracked and fused here with the edge's own pipeline code.
         # (A stream-head query travels the same queue: see _on_stream_query.)
@@ -251,6 +255,10 @@ class CloudNode(Node):
         if frag.edge_id != edge_id or frag.seq != seq:
             self._reject(key, f"payload is {frag.edge_id}/{frag.seq} but the key says {edge_id}/{seq}", None)
             return
+        mismatch = self._take_grid(frag)
+        if mismatch:  # never fusable here: refused before it is stored (and acked "stored")
+            self._reject(key, mismatch, (edge_id, seq))
+            return
         try:
             new = self.store.put(edge_id, seq, data)  # the opened bytes: one format in the store
         except (sqlite3.Error, OSError) as e:  # not stored, so not acked: the edge re-sends it
@@ -276,6 +284,23 @@ class CloudNode(Node):
             self.session.put(self.keys.ack(edge_id), encode(ack), congestion_control=BLOCK)
         except zenoh.ZError as e:  # the edge re-sends it, and is acked as a duplicate
             self.log.warning("ack for %s/%d not sent: %s", edge_id, seq, e)
+
+    def _take_grid(self, frag: Fragment) -> str:
+        """The world's one grid (voxel size, block resolution, truncation) is the first stored
+        fragment's; "" if ``frag`` is on it (or sets it), else why it cannot be fused here."""
+        grid = (float(frag.voxel_size_m), int(frag.block_resolution), float(frag.sdf_trunc_m))
+        with self._lock:
+            if self._grid is None:
+                self._grid = grid
+                return ""
+            mine = self._grid
+        if np.allclose(grid, mine):
+            return ""
+        return (
+            f"its grid (voxel {grid[0]:g} m, blocks of {grid[1]}, truncation {grid[2]:g} m) is not this "
+            f"cloud's (voxel {mine[0]:g} m, blocks of {mine[1]}, truncation {mine[2]:g} m, the first "
+            "stored fragment's): set the same edge.params.fusion on every edge"
+        )
 
     def _note_stored(self, frag: Fragment) -> None:
         if not len(frag.frame_indices):
@@ -509,7 +534,10 @@ class CloudNode(Node):
                 self.busy_s += dt
             if done is not None:
                 assert self.session is not None
-                self.session.put(self.keys.ack(done.edge_id), encode(done), congestion_control=BLOCK)
+                try:
+                    self.session.put(self.keys.ack(done.edge_id), encode(done), congestion_control=BLOCK)
+                except zenoh.ZError as e:  # the edge sends its OffloadEnd again, and is answered then
+                    self.log.warning("offload answer to %s not sent: %s", done.edge_id, e)
 
     def _telemetry(self) -> None:
         tel = Telemetry(
@@ -544,17 +572,84 @@ class CloudNode(Node):
             self._finalize.append(query)
 
     # -- fusion (main thread) ----------------------------------------------------------------
-    def _reload(self) -> None:
-        for edge_id, seq, payload in self.store.iter_all():
+    def _reload(self) -> list[tuple[str, int]]:
+        """A restart, first part (before this node subscribes): what the store holds, read row
+        by row. Each stored fragment's head (the stream-head answers), the world's grid and the
+        stream ends are known once this returns; the fragments, in the order they were stored,
+        are what :meth:`_reload_fuse` fuses (after subscribing: a restarted cloud answers and
+        stores while it re-fuses). A row that cannot be read, or a fragment that cannot be
+        decoded or is on another grid, is logged, counted (``fragments_store_corrupt``) and
+        skipped; the others are reloaded."""
+        try:
+            keys = self.store.keys()
+        except sqlite3.DatabaseError as e:  # not even the index: nothing to reload from
+            self.store_corrupt += 1
+            self.log.error("fragment store %s unreadable (%s): nothing reloaded", self.store.path, e)
+            return []
+        ordered, bad = self.store.arrival_order(keys)
+        for edge_id, seq, why in bad:
+            self._skip_stored(edge_id, seq, f"row unreadable: {why}")
+        todo: list[tuple[str, int]] = []
+        for edge_id, seq, _t in ordered:
+            frag = self._read_stored(edge_id, seq)
+            if frag is None:
+                continue
+            mismatch = self._take_grid(frag)
+            if mismatch:
+                self._skip_stored(edge_id, seq, mismatch)
+                continue
+            self._note_stored(frag)
+            todo.append((edge_id, seq))
+        try:
+            for edge_id, final_seq, _frames_total in self.store.iter_ends():
+                self._stored_ends.setdefault(edge_id, final_seq)
+        except sqlite3.DatabaseError as e:
+            self.store_corrupt += 1
+            self.log.error("stream ends in %s unreadable (%s)", self.store.path, e)
+        if todo:
+            self.log.info("fragment store %s holds %d fragments: re-fusing them", self.store.path, len(todo))
+        return todo
+
+    def _read_stored(self, edge_id: str, seq: int) -> Fragment | None:
+        try:
+            payload = self.store.get(edge_id, seq)
+        except sqlite3.DatabaseError as e:
+            self._skip_stored(edge_id, seq, f"row unreadable: {e}")
+            return None
+        if payload is None:
+            return None
+        try:
+            return decode(payload, Fragment, limits=self.limits)
+        except ProtoError as e:
+            self._skip_stored(edge_id, seq, f"payload unreadable: {e}")
+            return None
+
+    def _skip_stored(self, edge_id: str, seq: int, why: str) -> None:
+        self.store_corrupt += 1
+        self.log.error("stored fragment %s/%d not reloaded: %s", edge_id, seq, why)
+
+    def _reload_fuse(self, todo: list[tuple[str, int]]) -> None:
+        """A restart, second part: fuse the reloaded fragments, one read at a time (memory as
+        for new ones), then apply the stored stream ends. Fragments that arrive meanwhile are
+        stored, acked and queued behind (the main loop fuses them next)."""
+        for edge_id, seq in todo:
+            if self.stop.is_set():
+                return
+            frag = self._read_stored(edge_id, seq)
+            if frag is None:
+                continue
+            t0 = time.perf_counter()
             try:
-                frag = decode(payload, Fragment, limits=self.limits)
-                self._note_stored(frag)
                 self.fusion.add_fragment(frag)
                 self.reloaded += 1
-            except (ProtoError, ValueError) as e:
-                self.log.error("stored fragment %s/%d unreadable: %s", edge_id, seq, e)
-        for edge_id, final_seq, frames_total in self.store.iter_ends():
-            self._stored_ends.setdefault(edge_id, final_seq)
+            except ValueError as e:
+                self._skip_stored(edge_id, seq, f"not fused: {e}")
+            self.busy_s += time.perf_counter() - t0
+        try:
+            ends = list(self.store.iter_ends())
+        except sqlite3.DatabaseError:
+            ends = []  # counted by _reload
+        for edge_id, final_seq, frames_total in ends:
             self.fusion.mark_end(edge_id, final_seq, frames_total)
         if self.reloaded:
             # Their loop candidates are queued: the slow path verifies them behind new fragments.
@@ -718,6 +813,8 @@ class CloudNode(Node):
                 self._t_recv[(frag.edge_id, frag.seq)] = t_recv
                 self._dirty = True
         except ValueError as e:
+            self.not_fused += 1
+            self.last_not_fused_reason = f"{frag.edge_id}/{frag.seq}: {e}"[:500]
             self.log.error("fragment %s/%d not fused: %s", frag.edge_id, frag.seq, e)
         self.busy_s += time.perf_counter() - t0
 
@@ -831,7 +928,7 @@ class CloudNode(Node):
     def main_loop(self) -> None:
         assert self.session is not None
         s = self.session
-        self._reload()
+        reloaded = self._reload()
         ents = [
             s.declare_subscriber(self.keys.fragments_all(), self._on_fragment),
             s.declare_subscriber(self.keys.relay_fragments_all(), self._on_relay_fragment),
@@ -847,9 +944,9 @@ class CloudNode(Node):
         # made while no fragment waits. After subscribing: a fragment that comes meanwhile is
         # stored and acked as ever.
         fz = self.settings.edge.params.fusion
-        self.fusion.prepare_grid(
-            (fz.voxel_size_m, fz.block_resolution, fz.sdf_trunc_m), self.settings.cloud.grid_initial_blocks
-        )
+        with self._lock:  # the stored fragments' grid, where there are any
+            grid = self._grid or (fz.voxel_size_m, fz.block_resolution, fz.sdf_trunc_m)
+        self.fusion.prepare_grid(grid, self.settings.cloud.grid_initial_blocks)
         interval = self.settings.cloud.mesh_interval_s
         self.every(self.settings.telemetry_interval_s, self._telemetry)
         worker = threading.Thread(target=self._offload_loop, daemon=True, name="cloud-offload")
@@ -860,6 +957,7 @@ class CloudNode(Node):
         # (root or CAP_SYS_NICE; else the default priority). Set after the threads started, so
         # they do not inherit it.
         _set_thread_nice(self.settings.cloud.fast_path_nice)
+        self._reload_fuse(reloaded)
         cs = self.settings.cloud
         while not self.stop.is_set():
             self._refill()
@@ -961,6 +1059,9 @@ class CloudNode(Node):
             "fragments_store_read_errors": self.store_read_errors,
             "fragments_unread": self.fragments_unread,
             "fragments_reloaded": self.reloaded,
+            "fragments_store_corrupt": self.store_corrupt,
+            "fragments_not_fused": self.not_fused,
+            "last_not_fused_reason": self.last_not_fused_reason,
             "frames_offloaded_received": self.workers.frames_received,
             "frames_offloaded_rejected": self.frames_rejected + self.workers.frames_rejected,
             "frames_offloaded_stale": self.workers.stale_packets,

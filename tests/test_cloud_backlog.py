@@ -119,7 +119,7 @@ def test_a_store_read_error_is_tried_again_then_left_in_the_store(
     again = _node(tmp_path)
     reloaded: list[int] = []
     again.fusion.add_fragment = lambda frag: reloaded.append(frag.seq)  # type: ignore[method-assign]
-    again._reload()
+    again._reload_fuse(again._reload())
     assert reloaded == list(range(n)) and again.reloaded == n
     again.store.close()
 
@@ -166,7 +166,7 @@ def test_a_replayed_stream_end_on_a_stored_seq_completes_the_stream(tmp_path: Pa
     assert (em.final_seq, em.frames_total) == (2, 30)
     node.store.close()
     again = _node(tmp_path)  # restart: the end is in the store
-    again._reload()
+    again._reload_fuse(again._reload())
     assert again.fusion.edges[edge].complete() and again.fusion.edges[edge].frames_total == 30
     assert again.reloaded == 3
     again.store.close()

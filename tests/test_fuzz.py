@@ -124,12 +124,13 @@ def fragments(draw: st.DrawFn) -> Fragment:
     keys = rng.choice(1000, size=n_blocks, replace=False)
     block_keys = np.stack([keys, -keys, keys % 7], axis=1).astype(np.int32)
     final = draw(st.booleans())
+    voxel_m = draw(pos_f)
     return Fragment(
         edge_id=draw(ids),
         seq=draw(nonneg),
-        voxel_size_m=draw(pos_f),
+        voxel_size_m=voxel_m,
         block_resolution=res,
-        sdf_trunc_m=draw(pos_f),
+        sdf_trunc_m=draw(st.floats(min_value=voxel_m, allow_nan=False, allow_infinity=False)),
         block_keys=block_keys.reshape(n_blocks, 3),
         tsdf_q=rng.integers(-127, 128, shape).astype(np.int8),
         weight_q=rng.integers(0, 256, shape).astype(np.uint8),
