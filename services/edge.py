@@ -608,8 +608,16 @@ class EdgeNode(Node):
 
     def _on_peer_frames(self, sample: zenoh.Sample) -> None:
         got = self._origin_message(sample, lambda o: self.keys.peer_frames(o, self.node_id), "peer frame")
-        if got is not None:
-            self.peer_inbox.put(got[0])  # blocks when full: back-pressure to the origin
+        if got is None:
+            return
+        while not self.stop.is_set():  # blocks while full (back-pressure), but not past a stop
+            try:
+                self.peer_inbox.put(got[0], timeout=0.2)
+                return
+            except queue.Full:
+                continue
+        # (the origin keeps its frames until their fragments are stored, and falls back)
+        self.log.warning("stopping: a frame offloaded here by %s is dropped", got[2])
 
     def _on_peer_forward(self, sample: zenoh.Sample) -> None:
         """A frame (or a session's end) another edge sends to the cloud through us."""
@@ -673,7 +681,7 @@ class EdgeNode(Node):
         for a first message and then drain what is queued. True if anything was served.
         """
         served = False
-        while True:
+        while not self.stop.is_set():  # (an origin that keeps sending never empties the inbox)
             if until_s is not None:
                 timeout = until_s - time.time()
                 if timeout <= 0:
@@ -685,16 +693,26 @@ class EdgeNode(Node):
             except queue.Empty:
                 return served
             served = True
-            done = self.peer_workers.handle(msg)
+            try:
+                done = self.peer_workers.handle(msg)
+            except Exception:  # one bad message must not end this edge (its own stream too)
+                self.log.exception("a message offloaded here failed")
+                continue
             busy_s = self.peer_workers.last_wall_busy_s  # compute only: relaying is radio time
             stall_s = self.throttle.after(busy_s)
             self.peer_ms.append((busy_s + stall_s) * 1e3)
             self.exec_cpu_s += self.peer_workers.last_busy_s / self.throttle.share
             if done is not None:
                 assert self.session is not None
-                self.session.put(
-                    self.keys.peer_done(self.node_id, done.edge_id), encode(done), congestion_control=BLOCK
-                )
+                try:
+                    self.session.put(
+                        self.keys.peer_done(self.node_id, done.edge_id),
+                        encode(done),
+                        congestion_control=BLOCK,
+                    )
+                except zenoh.ZError as e:  # the origin re-sends its end (or its progress comes later)
+                    self.log.warning("answer to %s not sent: %s", done.edge_id, e)
+        return served
 
     # -- messages out ------------------------------------------------------------------------
     def _send(self, frag: Fragment) -> None:

@@ -92,6 +92,7 @@ class OffloadWorkers:
         self.frames_rejected = 0
         self.stale_packets = 0  # packets of a session older than the one open for their origin
         self.fragments_failed = 0  # fragments on_fragment refused (their frames go back to the origin)
+        self.packets_failed = 0  # packets whose tracking or fusion raised (likewise)
         self.frame_ms: list[float] = []  # wall ms per tracked-and-fused frame (latency)
         # The same and the wall ms per whole packet (decoding too), leaving out each session's
         # first WARMUP_PACKETS: a session's start (its pipeline made, the first step seeded from
@@ -204,7 +205,12 @@ class OffloadWorkers:
         w.next_packet = pkt.seq + 1
         t0 = time.perf_counter()
         bg0 = w.pipeline.stats.background_cpu_s  # a fragment closed in a worker thread
-        frags = w.pipeline.process(frame)
+        try:
+            frags = w.pipeline.process(frame)
+        except Exception:  # one bad frame (say, an index not after the last): not the worker
+            self._fail(w, edge_id, f"packet {pkt.seq} failed")
+            self.packets_failed += 1
+            return None
         self._background_cpu_s += w.pipeline.stats.background_cpu_s - bg0
         self.frame_ms.append((time.perf_counter() - t0) * 1e3)
         if pkt.seq >= WARMUP_PACKETS:
@@ -234,16 +240,20 @@ class OffloadWorkers:
             self.on_fragment(frag)
             return True
         except Exception:  # the store, the encoder: the frames must not be lost with it
-            self.log.exception(
-                "offload session %d of %s: fragment %d not handed on; the origin re-processes "
-                "its frames from the last durable point",
-                w.session,
-                edge_id,
-                frag.seq,
-            )
-            w.failed = w.broken = True
+            self._fail(w, edge_id, f"fragment {frag.seq} not handed on")
             self.fragments_failed += 1
             return False
+
+    def _fail(self, w: OffloadSession, edge_id: str, what: str) -> None:
+        """Mark ``w`` failed (in an ``except``: the traceback is logged): it takes in no more
+        packets, and its end sends the origin back to the last durable point."""
+        self.log.exception(
+            "offload session %d of %s: %s; the origin re-processes its frames from the last durable point",
+            w.session,
+            edge_id,
+            what,
+        )
+        w.failed = w.broken = True
 
     def end(self, end: OffloadEnd) -> OffloadDone:
         """Close a session: flush (or finish, at the end of the stream) its open fragment."""

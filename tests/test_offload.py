@@ -492,6 +492,89 @@ def test_a_fragment_not_handed_on_ends_the_session_at_the_last_progress() -> Non
     assert [f.seq for f in got] == [7] and "edge0" not in w.sessions  # nothing flushed after it
 
 
+def test_a_packet_whose_frame_fails_ends_the_session_at_the_last_progress() -> None:
+    """Frame indices that do not increase (a camera whose counter restarted, a buggy origin)
+    make the fragment invalid as it closes: the worker logs it, refuses the session's later
+    packets and answers its end from the last progress, so the origin re-processes the rest
+    (the error used to escape handle() and end the serving peer edge, its own stream too)."""
+    import dataclasses
+
+    cfg = SyntheticConfig.from_preset("room", frames=7, laps=0.1, width=160, height=120, fps_hz=10.0)
+    from edge_node.offload import encode_frame
+
+    got: list[Fragment] = []
+    w = OffloadWorkers(EdgeParams(fragment_frames=2), got.append, logging.getLogger("t"))
+    frames = list(SyntheticSource(cfg))
+    indices = [0, 1, 2, 3, 4, 4, 6]  # packet 5 repeats index 4: its fragment fails as packet 6 closes it
+    outs = [
+        w.handle(
+            encode_frame(
+                dataclasses.replace(frames[i], index=ix),
+                "edge0",
+                i,
+                session=3,
+                fragment_seq_start=0 if i == 0 else None,
+            )
+        )
+        for i, ix in enumerate(indices)
+    ]
+    assert w.packets_failed == 1 and w.sessions["edge0"].failed
+    progress = [o for o in outs if isinstance(o, OffloadProgress)]
+    done = w.handle(OffloadEnd(edge_id="edge0", session=3, frames_sent=7, end_of_stream=True))
+    assert [f.seq for f in got] == [0, 1] and done.packets_processed == progress[-1].packets_before == 4
+    assert done.next_fragment_seq == progress[-1].fragment_seq + 1 and done.frames_processed == 0
+    assert "edge0" not in w.sessions
+
+
+def test_a_serving_peer_stops_while_an_origin_keeps_offloading(small_scene: Path, tmp_path: Path) -> None:
+    """SIGTERM on a peer that an origin offloads to without a pause: the peer stops within a
+    second (it drained "until empty", which an origin under back-pressure never lets happen)."""
+    import dataclasses
+
+    from edge_node.offload import encode_frame
+
+    s = Settings()
+    s.edge.id = "p1"
+    s.edge.serve_only = True
+    s.edge.dataset = str(small_scene)
+    s.edge.spill_dir = tmp_path / "spill"
+    bus = FakeBus()
+    peer = EdgeNode(s)
+    peer.session = FakeSession(bus)  # type: ignore[assignment]
+    runner = threading.Thread(target=peer.main_loop, daemon=True)
+    runner.start()
+    cfg = SyntheticConfig.from_preset("room", frames=4, laps=0.1, width=160, height=120, fps_hz=10.0)
+    frames = list(SyntheticSource(cfg))
+    key = Keys(s.site).peer_frames("edge0", "p1")
+    origin_stop = threading.Event()
+
+    def origin() -> None:  # its puts block while the peer's inbox is full (back-pressure)
+        bus.deliver(key, encode(encode_frame(frames[0], "edge0", 0, session=1, fragment_seq_start=0)))
+        seq = 0
+        while not origin_stop.is_set():
+            seq += 1
+            frame = dataclasses.replace(frames[seq % 4], index=seq)
+            bus.deliver(key, encode(encode_frame(frame, "edge0", seq, session=1)))
+
+    sender = threading.Thread(target=origin, daemon=True)
+    sender.start()
+    try:
+        deadline = time.time() + 30
+        while peer.peer_workers.frames_received < 5 and time.time() < deadline:
+            time.sleep(0.05)
+        assert peer.peer_workers.frames_received >= 5
+        t_stop = time.time()
+        peer.stop.set()  # what SIGTERM does
+        runner.join(10)
+        assert not runner.is_alive() and time.time() - t_stop < 3.0
+        origin_stop.set()
+        sender.join(2)  # its callback's put returns once the peer stopped (the frame is dropped)
+        assert not sender.is_alive()
+    finally:
+        origin_stop.set()
+        peer.stop.set()
+
+
 def test_busy_time_is_thread_cpu_not_wall_nor_the_fragment_callback() -> None:
     """A frame's energy time is its CPU time: waiting (for the cores, here a sleep inside the
     pipeline) counts in the wall time only, and the fragment callback in neither."""
