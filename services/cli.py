@@ -11,6 +11,7 @@ from typing import Annotated, Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 # OpenBLAS's idle worker threads fight Open3D's kernels for the cores (measured: 80x slower
@@ -32,7 +33,7 @@ class Role(StrEnum):
 
 def _fail(msg: str) -> None:
     """One line, exit status 2, no traceback: for bad arguments and bad datasets."""
-    console.print(f"[red]error:[/red] {msg}", highlight=False, soft_wrap=True)
+    console.print(f"[red]error:[/red] {escape(msg)}", highlight=False, soft_wrap=True)
     raise typer.Exit(2)
 
 
@@ -110,10 +111,16 @@ def _run(settings, dataset: str, out: Path, edges: int) -> None:
     except (SourceError, RunConfigError) as e:  # a source that cannot be read, bad run settings
         _fail(str(e))
     except RunError as e:
-        console.print(f"[red]run failed:[/red] {e}")
+        console.print(f"[red]run failed:[/red] {escape(str(e))}")
         raise typer.Exit(1) from None
+    except KeyboardInterrupt:  # (run_local has stopped every service by now)
+        console.print(
+            f"interrupted: the run's services are stopped; {escape(str(out))} holds an incomplete run "
+            "(the next run there clears it)"
+        )
+        raise typer.Exit(130) from None
     _print_summary(report)
-    console.print(f"wrote {out}/mesh.ply, trajectory.txt, report.json, config.json")
+    console.print(f"wrote {escape(str(out))}/mesh.ply, trajectory.txt, report.json, report.html, config.json")
 
 
 @app.command()
@@ -122,7 +129,7 @@ def demo(
     frames: Annotated[int, typer.Option(help="frames to render", min=10)] = 240,
     laps: Annotated[float, typer.Option(help="times the camera circles the room", min=0.1)] = 2.0,
     edges: Annotated[
-        int | None, typer.Option(help="edge processes [default: run.edges, 2]", min=1, max=64)
+        int | None, typer.Option(help="edge processes (default: run.edges, 2)", min=1, max=64)
     ] = None,
     preset: Annotated[str, typer.Option(help="synthetic scene preset")] = "room",
     config: ConfigOpt = None,
@@ -146,7 +153,9 @@ def demo(
     except ValueError as e:  # an unknown preset; the run's settings (RunConfigError); --out
         _fail(str(e))
     scene_dir = out / "scene"
-    console.print(f"rendering synthetic scene '{preset}' ({frames} frames) to {scene_dir}")
+    console.print(
+        f"rendering synthetic scene '{escape(preset)}' ({frames} frames) to {escape(str(scene_dir))}"
+    )
     src = SyntheticSource(cfg)
     write_tum_folder(
         scene_dir,
@@ -164,7 +173,7 @@ def run(
     out: Annotated[Path, typer.Option("--out", "-o", help="output directory")] = Path("out/run"),
     edges: Annotated[
         int | None,
-        typer.Option(help="edge processes, each takes a part [default: run.edges, 2]", min=1, max=64),
+        typer.Option(help="edge processes, each takes a part (default: run.edges, 2)", min=1, max=64),
     ] = None,
     config: ConfigOpt = None,
     quiet: QuietOpt = False,
@@ -284,7 +293,7 @@ def certs(
     except OSError as e:  # the folder cannot be made or written
         _fail(f"{out}: {e.strerror or e}")
     made = ", ".join(res["created"]) or "nothing (all present)"
-    console.print(f"{out}: created {made}; {len(res['nodes'])} node certificates")
+    console.print(f"{escape(str(out))}: created {made}; {len(res['nodes'])} node certificates")
 
 
 @app.command("seal-key")
@@ -299,7 +308,7 @@ def seal_key(
         write_key_file(out, overwrite=force)
     except (SealingKeyError, FileExistsError, OSError) as e:
         _fail(str(e))
-    console.print(f"{out}: new sealing key (give the same file to every edge and the cloud)")
+    console.print(f"{escape(str(out))}: new sealing key (give the same file to every edge and the cloud)")
 
 
 @app.command("eval")
@@ -477,7 +486,7 @@ def config_cmd(
         for col in ("option", "default", "meaning"):
             t.add_column(col, overflow="fold")
         for name, default, meaning in describe_options():
-            t.add_row(name, json.dumps(default, default=str), meaning)
+            t.add_row(escape(name), escape(json.dumps(default, default=str)), escape(meaning))
         Console(width=160).print(t)
         return
     print(json.dumps(_settings(config, {}).model_dump(mode="json"), indent=2))
@@ -551,7 +560,7 @@ def report(
         path = write_report(run_dir)
     except ReportError as e:
         _fail(str(e))
-    console.print(f"wrote {path}")
+    console.print(f"wrote {escape(str(path))}")
 
 
 @app.command()

@@ -17,6 +17,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass
@@ -178,19 +179,32 @@ class LocalCluster:
                 raise RunError(f"{p.node_id} exited with status {rc}: " + " | ".join(lines[-5:]))
 
     def stop_all(self, timeout_s: float = 15.0) -> dict[str, int | None]:
-        # Edges first, the router last, so that everyone can close its session cleanly.
+        """SIGTERM to every process, edges first and the router last (so that everyone can close
+        its session cleanly); one that does not stop within ``timeout_s`` is killed. A Ctrl-C
+        meanwhile is ignored (the processes run in sessions of their own, so the terminal's
+        SIGINT never reaches them: an interrupted stop left the router and cloud running), and
+        whatever still runs if this is cut short anyway is killed."""
         order = {"edge": 0, "scheduler": 1, "cloud": 2, "router": 3}
         codes: dict[str, int | None] = {}
-        for p in sorted(self.procs, key=lambda p: order.get(p.role, 0)):
-            if p.popen.poll() is None:
-                p.popen.send_signal(signal.SIGTERM)
-                try:
-                    p.popen.wait(timeout_s)
-                except subprocess.TimeoutExpired:
-                    log.warning("%s did not stop in %.0f s; killing it", p.node_id, timeout_s)
+        in_main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None
+        try:
+            for p in sorted(self.procs, key=lambda p: order.get(p.role, 0)):
+                if p.popen.poll() is None:
+                    p.popen.send_signal(signal.SIGTERM)
+                    try:
+                        p.popen.wait(timeout_s)
+                    except subprocess.TimeoutExpired:
+                        log.warning("%s did not stop in %.0f s; killing it", p.node_id, timeout_s)
+                        p.popen.kill()
+                        p.popen.wait()
+                codes[p.node_id] = p.popen.returncode
+        finally:
+            for p in self.procs:
+                if p.popen.poll() is None:
                     p.popen.kill()
-                    p.popen.wait()
-            codes[p.node_id] = p.popen.returncode
+            if in_main and previous is not None:
+                signal.signal(signal.SIGINT, previous)
         return codes
 
 
@@ -215,10 +229,28 @@ def _alive_ids(session: zenoh.Session, keys: Keys) -> set[str]:
 RUN_MARKER = ".edgerecon-run"
 
 
+# What a run writes into its --out folder (evaluation/report.py names the report's files): the
+# next run there removes them first, so that a run that fails or is interrupted leaves no old
+# report beside its own partial results (an old store would also be reloaded into the new map).
+RUN_OUTPUTS = (
+    "cloud-store",
+    "run",
+    "mesh.ply",
+    "trajectory.txt",
+    "trajectory_edges.txt",
+    "report.json",
+    "report.html",
+    "cloud_stats.json",
+    "mesh_views.png",
+    "trajectory.png",
+    "stage_timing.png",
+    "network_energy.png",
+)
+
+
 def stale_outputs(out_dir: Path) -> tuple[Path, ...]:
-    """What a run leaves in ``out_dir`` that the next run there removes first (an old store
-    would be reloaded and mixed into the new map)."""
-    return (out_dir / "cloud-store", out_dir / "run", out_dir / "mesh.ply", out_dir / "trajectory.txt")
+    """What a run leaves in ``out_dir`` that the next run there removes first."""
+    return tuple(out_dir / name for name in RUN_OUTPUTS)
 
 
 def check_output_dir(out_dir: Path) -> list[Path]:

@@ -266,6 +266,18 @@ CASES: dict[str, Case] = {
         args=lambda d: ["serve", "router", "--listen", "bogus"],
         only_subprocess=True,  # serve sets up the process's logging
     ),
+    "path_with_brackets": Case(
+        lambda d: None,
+        "scans/[v2]",  # printed as given (rich markup took "[v2]" for a tag and dropped it)
+        r"no such file or folder",
+        args=lambda d: ["run", "--dataset", str(d / "scans" / "[v2]"), "--out", str(d / "o"), "--quiet"],
+    ),
+    "replay_rate_zero": Case(
+        lambda d: None,
+        None,  # refused before the output is cleared or a service started (it was found by the edge)
+        r"replay rate must be a positive number, got '0'",
+        args=lambda d: ["run", "--dataset", f"replay:{d}@0", "--out", str(d / "o"), "--quiet"],
+    ),
     # -------------------------------------------------------------------- edgerecon demo
     "demo_more_edges_than_frames": Case(
         lambda d: None,
@@ -490,6 +502,59 @@ def test_a_run_refused_for_its_settings_leaves_the_last_runs_results_alone(cases
     with pytest.raises(RunConfigError, match="not an edgerecon run's output folder"):
         run_local(Settings.model_validate({"run": {"quiet": True}}), str(cases_root / "good"), out)
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+
+
+def test_a_run_clears_every_output_of_the_last_one(tmp_path: Path) -> None:
+    """The next run in a run's folder removes all that the last one wrote, the report and its
+    figures included: a run that then fails or is interrupted leaves no old report beside its
+    own partial results (report.json, report.html, cloud_stats.json and the PNGs stayed)."""
+    from services.orchestrator import RUN_MARKER, RUN_OUTPUTS, _clear_output
+
+    out = tmp_path / "out"
+    (out / "run").mkdir(parents=True)
+    (out / "cloud-store").mkdir()
+    (out / RUN_MARKER).write_text("")
+    for name in RUN_OUTPUTS:
+        if not (out / name).exists():
+            (out / name).write_text("from the last run\n")
+    (out / "scene").mkdir()  # a demo's rendered scene is its input, not an output: kept
+    assert {"report.json", "report.html", "cloud_stats.json", "trajectory_edges.txt"} <= set(RUN_OUTPUTS)
+    assert any(n.endswith(".png") for n in RUN_OUTPUTS)
+    _clear_output(out)
+    assert sorted(p.name for p in out.iterdir()) == sorted([RUN_MARKER, "scene"])
+
+
+def test_a_ctrl_c_while_the_services_stop_leaves_none_running(tmp_path: Path) -> None:
+    """A second Ctrl-C while a run stops its services is ignored until they have stopped (the
+    services run in sessions of their own and never see the terminal's SIGINT: cut short, the
+    stop left the router and the cloud running, orphaned)."""
+    import signal
+    import threading
+    import time
+
+    from services.config import Settings
+    from services.orchestrator import LocalCluster, _Proc
+
+    cluster = LocalCluster(Settings(), tmp_path)
+    slow_stop = (
+        "import signal, sys, time; "
+        "signal.signal(signal.SIGTERM, lambda *a: (time.sleep(1.0), sys.exit(0))); time.sleep(60)"
+    )
+    for i, role in enumerate(("edge", "cloud", "router")):
+        p = subprocess.Popen([sys.executable, "-c", slow_stop], start_new_session=True)
+        cluster.procs.append(_Proc(f"n{i}", role, p, tmp_path / f"n{i}.log"))
+    time.sleep(0.5)  # their SIGTERM handlers are installed
+    timer = threading.Timer(0.3, lambda: os.kill(os.getpid(), signal.SIGINT))  # the Ctrl-C
+    timer.start()
+    try:
+        codes = cluster.stop_all(timeout_s=10)
+    finally:
+        timer.join()
+        for p in cluster.procs:
+            if p.popen.poll() is None:
+                p.popen.kill()
+    assert codes == {"n0": 0, "n1": 0, "n2": 0}
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
 
 
 def test_a_router_that_cannot_listen_says_so_in_one_line() -> None:

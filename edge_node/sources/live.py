@@ -64,6 +64,8 @@ def replay_recording(spec: str) -> tuple[str, float]:
         value = float(rate) if at else 1.0
     except ValueError:
         raise SourceError(f"replay rate must be a number, got {rate!r} in {spec!r}") from None
+    if not (np.isfinite(value) and value > 0):  # (found here, before a run starts its services)
+        raise SourceError(f"replay rate must be a positive number, got {rate!r} in {spec!r}")
     return path, value
 
 
