@@ -111,7 +111,11 @@ class CloudParams(BaseModel):
 class FragmentRecord:
     edge_id: str
     seq: int
-    blocks: BlockSet
+    # Its blocks as they came (int8/uint8: 5 bytes a voxel, not float32's 20: a four-edge or
+    # an hour-long map is kept for re-fusion in a quarter of the memory); ``blocks`` rebuilds
+    # the float blocks, for the few times they are fused or meshed.
+    quantised: QuantisedBlocks | None
+    grid: tuple[float, int, float]  # voxel size, block resolution, truncation
     T_edge_frag: np.ndarray
     frame_indices: np.ndarray
     timestamps_s: np.ndarray
@@ -121,6 +125,11 @@ class FragmentRecord:
     fused_unix_s: float | None = None
     T_world_frag: np.ndarray | None = None  # its pose in the world (after optimisation)
     T_fused: np.ndarray | None = None  # the pose its blocks are in the world TSDF with
+
+    @property
+    def blocks(self) -> BlockSet:
+        assert self.quantised is not None
+        return dequantise(self.quantised, *self.grid)
 
 
 @dataclass
@@ -396,11 +405,11 @@ class CloudFusion:
             self.anchor = frag.edge_id
             em.T_world_edge = np.eye(4)
             em.joined_unix_s = time.time()
-        q = QuantisedBlocks(frag.block_keys, frag.tsdf_q, frag.weight_q, frag.color_q)
         rec = FragmentRecord(
             edge_id=frag.edge_id,
             seq=frag.seq,
-            blocks=dequantise(q, frag.voxel_size_m, frag.block_resolution, frag.sdf_trunc_m),
+            quantised=QuantisedBlocks(frag.block_keys, frag.tsdf_q, frag.weight_q, frag.color_q),
+            grid=grid,
             T_edge_frag=np.asarray(frag.T_edge_frag, np.float64),
             frame_indices=np.asarray(frag.frame_indices),
             timestamps_s=np.asarray(frag.frame_timestamps_s),
@@ -411,12 +420,13 @@ class CloudFusion:
         em.fragments[frag.seq] = rec
         t0 = time.perf_counter()
         try:
+            blocks = rec.blocks
             if em.joined:
-                self._fuse_world(em, rec)
+                self._fuse_world(em, rec, blocks)
             else:
                 if em.local is None:
                     em.local = self._new_grid()
-                em.local.fuse(rec.blocks, rec.T_edge_frag)
+                em.local.fuse(blocks, rec.T_edge_frag)
         except Exception:
             # Not fused (blocks posed beyond the grid's coordinates, say): not in the map's
             # bookkeeping either, so that its frames stay out of the trajectory. (Fused into the
@@ -475,10 +485,10 @@ class CloudFusion:
         assert em.T_world_edge is not None
         return em.T_world_edge @ rec.T_edge_frag
 
-    def _fuse_world(self, em: EdgeMap, rec: FragmentRecord) -> None:
+    def _fuse_world(self, em: EdgeMap, rec: FragmentRecord, blocks: BlockSet | None = None) -> None:
         assert self.world is not None and em.T_world_edge is not None
         rec.T_world_frag = self._initial_pose(em, rec)
-        self.world.fuse(rec.blocks, rec.T_world_frag)
+        self.world.fuse(rec.blocks if blocks is None else blocks, rec.T_world_frag)
         rec.T_fused = rec.T_world_frag.copy()
         rec.fused_unix_s = time.time()
         self.fragments_fused_world += 1
@@ -945,8 +955,9 @@ class CloudFusion:
             if self._moved(rec) is None:  # moved back since
                 continue
             assert rec.T_fused is not None and rec.T_world_frag is not None
-            self.world.fuse(rec.blocks, rec.T_fused, sign=-1.0)
-            self.world.fuse(rec.blocks, rec.T_world_frag)
+            blocks = rec.blocks
+            self.world.fuse(blocks, rec.T_fused, sign=-1.0)
+            self.world.fuse(blocks, rec.T_world_frag)
             rec.T_fused = rec.T_world_frag.copy()
             done += 1
         self.refused += done

@@ -393,7 +393,8 @@ def test_interpolated_trajectory_removes_drift_inside_fragments() -> None:
         em.fragments[k] = FragmentRecord(
             edge_id="e",
             seq=k,
-            blocks=None,  # type: ignore[arg-type]  # trajectory() reads poses only
+            quantised=None,  # trajectory() reads poses only
+            grid=(0.02, 16, 0.08),
             T_edge_frag=T_edge_frag,
             frame_indices=np.arange(k * n, (k + 1) * n),
             timestamps_s=np.arange(k * n, (k + 1) * n) / 30.0,
