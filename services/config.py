@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any, Literal
 
@@ -466,9 +467,42 @@ def load_settings(config_file: Path | None = None, overrides: dict[str, Any] | N
                 f"{config_file}: the top level must be a JSON object of settings "
                 f'(e.g. {{"edge": {{...}}}}), got {type(data).__name__}'
             )
+    check_environment()
     env = Settings().model_dump(exclude_unset=True)  # what the environment set
     merged = _deep_update(_deep_update(data, env), overrides or {})
     return Settings(**merged)
+
+
+# EDGERECON_* variables that are not settings: the compose file's image, the compiled kernels'
+# switch (cloud_node/kernels.py), the tests' data folder (either name).
+NOT_SETTINGS_ENV = ("EDGERECON_IMAGE", "EDGERECON_NUMBA", "EDGERECON_DATA_DIR", "EDGERECON_DATA")
+
+
+def check_environment(environ: dict[str, str] | None = None) -> None:
+    """Refuse an ``EDGERECON_*`` variable that names no setting (``EDGERECON_EDGE_ID``, one
+    underscore, or a misspelt section): the settings would ignore it. Names inside a section
+    are checked by the settings themselves (extra fields are forbidden)."""
+    import difflib
+
+    top = {name.upper() for name in Settings.model_fields}
+    known = sorted(top)
+    for var in sorted(os.environ if environ is None else environ):
+        if not var.upper().startswith("EDGERECON_") or var.upper() in NOT_SETTINGS_ENV:
+            continue
+        head = var[len("EDGERECON_") :].split("__", 1)[0].upper()
+        if head in top:
+            continue
+        hint = ""
+        for section in known:
+            if head.startswith(section + "_") and "__" not in var:
+                inner = head[len(section) + 1 :]
+                hint = f" (a name inside a section takes two underscores: EDGERECON_{section}__{inner})"
+                break
+        else:
+            close = difflib.get_close_matches(head, known, n=1)
+            if close:
+                hint = f" (did you mean EDGERECON_{close[0]}{var[len('EDGERECON_') + len(head) :]}?)"
+        raise ValueError(f"environment variable {var} names no setting{hint}")
 
 
 def write_settings(settings: Settings, path: Path) -> None:

@@ -51,6 +51,28 @@ def test_a_misspelt_environment_variable_in_a_section_is_an_error(monkeypatch: p
         load_settings()
 
 
+@pytest.mark.parametrize(
+    ("var", "hint"),
+    [
+        ("EDGERECON_EDGE_ID", "two underscores: EDGERECON_EDGE__ID"),  # one underscore
+        ("EDGERECON_EDGEE__ID", "did you mean EDGERECON_EDGE__ID"),  # a misspelt section
+        ("EDGERECON_SITEE", "did you mean EDGERECON_SITE"),
+    ],
+)
+def test_an_environment_variable_that_names_no_setting_is_an_error(
+    monkeypatch: pytest.MonkeyPatch, var: str, hint: str
+) -> None:
+    """Outside a section the settings ignored it, so the setting it was meant for kept its
+    default without a word (EDGERECON_EDGE_ID=edge5: the edge stayed edge0)."""
+    monkeypatch.setenv(var, "edge5")
+    with pytest.raises(ValueError, match=f"{var} names no setting .*{hint}"):
+        load_settings()
+    monkeypatch.delenv(var)
+    for legit in ("EDGERECON_NUMBA", "EDGERECON_IMAGE", "EDGERECON_DATA_DIR", "EDGERECON_SITE"):
+        monkeypatch.setenv(legit, "x")  # not settings, or a top-level one
+    assert load_settings().site == "x"
+
+
 def test_options_list_every_setting_with_its_default() -> None:
     opts = {name: (default, meaning) for name, default, meaning in describe_options()}
     assert list(opts) == _leaves(Settings)
