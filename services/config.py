@@ -101,7 +101,10 @@ class EdgeSection(_Section):
     )
     outbox_memory_bytes: int = Field(64 * 1024 * 1024, ge=0, description="unacked bytes kept in memory")
     spill_dir: Path = Field(Path("edge-spill"), description="where unacked fragments spill past that")
-    follow_scheduler: bool = Field(True, description="offload when the scheduler says so")
+    follow_scheduler: bool = Field(
+        True,
+        description="follow the scheduler's decisions (cloud, peer:, cloud-via:); false: always fuse locally",
+    )
     offload_done_timeout_s: float = Field(
         60.0,
         gt=0,
