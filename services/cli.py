@@ -123,6 +123,18 @@ def _run(settings, dataset: str, out: Path, edges: int) -> None:
     console.print(f"wrote {escape(str(out))}/mesh.ply, trajectory.txt, report.json, report.html, config.json")
 
 
+def lap_warning(frames: int, laps: float) -> str:
+    """Why ``demo``'s scene will not track, or "": fewer than half the default's 120 frames a lap."""
+    per_lap = frames / laps
+    if per_lap >= 60:
+        return ""
+    return (
+        f"{frames} frames over {laps:g} laps is {per_lap:.0f} frames a lap (the default: 120); steps "
+        f"that long are lost by tracking, and the map with them: give more --frames or fewer --laps "
+        f"(e.g. --laps {max(0.1, frames / 120):.2g})"
+    )
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="output directory")] = Path("out/demo"),
@@ -147,11 +159,14 @@ def demo(
     try:
         cfg = SyntheticConfig.from_preset(preset, frames=frames, laps=laps)
         check_run_settings(settings, frames, n_edges)
-        check_output_dir(out)
+        check_output_dir(out, also=("scene",))  # (rendered into: not a folder of someone else's)
     except ValidationError as e:
         _fail(f"invalid scene: {_validation_line(e)}")
     except ValueError as e:  # an unknown preset; the run's settings (RunConfigError); --out
         _fail(str(e))
+    warning = lap_warning(frames, laps)
+    if warning:
+        console.print(f"[yellow]warning:[/yellow] {warning}", highlight=False)
     scene_dir = out / "scene"
     console.print(
         f"rendering synthetic scene '{escape(preset)}' ({frames} frames) to {escape(str(scene_dir))}"

@@ -253,20 +253,22 @@ def stale_outputs(out_dir: Path) -> tuple[Path, ...]:
     return tuple(out_dir / name for name in RUN_OUTPUTS)
 
 
-def check_output_dir(out_dir: Path) -> list[Path]:
+def check_output_dir(out_dir: Path, also: tuple[str, ...] = ()) -> list[Path]:
     """Refuse an ``out_dir`` a run cannot use: a file, or a folder that holds what a run would
-    remove (:func:`stale_outputs`) but was not made by a run (no ``RUN_MARKER``, no edgerecon
-    ``config.json``). Returns the stale paths there; changes nothing."""
+    remove (:func:`stale_outputs`) or overwrite (``also``: a demo's ``scene``) but was not made
+    by a run (no ``RUN_MARKER``, no edgerecon ``config.json``). Returns the stale paths there;
+    changes nothing."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise RunConfigError(f"{out_dir}: the output path is a file, not a folder")
     there = [p for p in stale_outputs(out_dir) if p.exists() or p.is_symlink()]
-    if there and not _made_by_a_run(out_dir):
-        names = ", ".join(p.name for p in there)
+    overwritten = [out_dir / name for name in also if (out_dir / name).exists()]
+    if (there or overwritten) and not _made_by_a_run(out_dir):
+        names = ", ".join(p.name for p in there + overwritten)
         raise RunConfigError(
             f"{out_dir}: holds {names} but neither {RUN_MARKER} nor an edgerecon config.json, so it "
-            "is not an edgerecon run's output folder: refusing to delete them (choose another --out, "
-            "or remove them yourself)"
+            "is not an edgerecon run's output folder: refusing to delete or overwrite them (choose "
+            "another --out, or remove them yourself)"
         )
     return there
 

@@ -286,6 +286,13 @@ CASES: dict[str, Case] = {
         r"10 frame\(s\) cannot be split over 20 edges",
         args=lambda d: ["demo", "--frames", "10", "--edges", "20", "--out", str(d / "demo"), "--quiet"],
     ),
+    "demo_into_a_folder_with_its_own_scene": Case(
+        lambda d: (d / "mine" / "scene").mkdir(parents=True),  # someone's recording, no run's marker
+        "mine",
+        r"holds scene but neither \.edgerecon-run nor an edgerecon config\.json.*"
+        r"refusing to delete or overwrite",
+        args=lambda d: ["demo", "--frames", "10", "--out", str(d / "mine"), "--quiet"],
+    ),
     "demo_unknown_preset": Case(
         lambda d: None,
         None,
@@ -555,6 +562,17 @@ def test_a_ctrl_c_while_the_services_stop_leaves_none_running(tmp_path: Path) ->
                 p.popen.kill()
     assert codes == {"n0": 0, "n1": 0, "n2": 0}
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+
+def test_demo_warns_when_its_scene_has_too_few_frames_a_lap() -> None:
+    """40 frames over the default 2 laps: 20 a lap, steps tracking loses (measured: ATE 0.79 m,
+    F-score 0.07, where 240 frames give 2.9 mm and 0.988); the warning names a --laps that works."""
+    from services.cli import lap_warning
+
+    assert lap_warning(240, 2.0) == "" and lap_warning(120, 2.0) == ""
+    msg = lap_warning(40, 2.0)
+    assert "20 frames a lap (the default: 120)" in msg and "--laps 0.33" in msg
+    assert "--laps 0.1" in lap_warning(10, 2.0)  # never below the option's minimum
 
 
 def test_a_router_that_cannot_listen_says_so_in_one_line() -> None:
