@@ -115,6 +115,8 @@ class CloudNode(Node):
         self.fragments_backlogged = 0
         self.rejected = 0
         self.duplicates = 0
+        self.conflicting = 0  # duplicates whose frames differ from the stored copy's (see _check_duplicate)
+        self.last_conflict = ""
         self.store_errors = 0  # received fragments the store failed to take (never acked)
         self.store_corrupt = 0  # stored fragments a restart could not read, decode or fuse (skipped)
         self.not_fused = 0  # stored (and acked) fragments whose fusion failed (logged)
@@ -270,6 +272,7 @@ class CloudNode(Node):
             self._enqueue(frag, t_recv)
         else:
             self.duplicates += 1
+            self._check_duplicate(frag)
             if frag.final and self.store.put_end(edge_id, seq, frag.frames_total):
                 # A restarted edge's replayed end, on a seq stored before without it.
                 with self._lock:
@@ -284,6 +287,26 @@ class CloudNode(Node):
             self.session.put(self.keys.ack(edge_id), encode(ack), congestion_control=BLOCK)
         except zenoh.ZError as e:  # the edge re-sends it, and is acked as a duplicate
             self.log.warning("ack for %s/%d not sent: %s", edge_id, seq, e)
+
+    def _check_duplicate(self, frag: Fragment) -> None:
+        """A fragment on a stored ``(edge_id, seq)`` is a re-sent copy, or (its frames differ)
+        another fragment under a seq already taken: an edge that started again from seq 0
+        without the stream head (no cloud then), or a fall-back that renumbered fragments its
+        offload target had also made. The first copy stays, so the frames only the new one
+        holds are not in the map: counted and logged (``fragments_conflicting``), not hidden."""
+        try:
+            payload = self.store.get(frag.edge_id, frag.seq)
+            stored = None if payload is None else decode(payload, Fragment, limits=self.limits)
+        except (sqlite3.Error, OSError, ProtoError):
+            return  # (a reload counts an unreadable row)
+        if stored is None or np.array_equal(stored.frame_indices, frag.frame_indices):
+            return
+        self.conflicting += 1
+        a, b = stored.frame_indices, frag.frame_indices
+        self.last_conflict = (
+            f"{frag.edge_id}/{frag.seq}: stored frames {a[0]}..{a[-1]}, this copy {b[0]}..{b[-1]}"
+        )
+        self.log.warning("fragment %s is not the stored one: the stored copy is kept", self.last_conflict)
 
     def _take_grid(self, frag: Fragment) -> str:
         """The world's one grid (voxel size, block resolution, truncation) is the first stored
@@ -1055,6 +1078,8 @@ class CloudNode(Node):
             "sealing": self.seal_key is not None,
             "open_ms_total": self.open_s * 1e3,
             "fragments_duplicate": self.duplicates,
+            "fragments_conflicting": self.conflicting,
+            "last_conflict": self.last_conflict,
             "fragments_store_errors": self.store_errors,
             "fragments_store_read_errors": self.store_read_errors,
             "fragments_unread": self.fragments_unread,

@@ -237,3 +237,20 @@ def test_a_restarted_cloud_answers_before_it_re_fuses_its_store(tmp_path: Path) 
     assert again.keys.stream_heads_all() in seen["declared"]
     assert again.keys.fragments_all() in seen["declared"]
     assert seen["head"].next_seq == 5 and seen["fused"] == 0 and len(seen["todo"]) == 5
+
+
+def test_a_duplicate_seq_with_other_frames_is_counted_not_hidden(tmp_path: Path) -> None:
+    """A re-sent copy is a plain duplicate; a fragment with other frames under a stored seq (an
+    edge that started again from seq 0 while the cloud was down) keeps the stored copy, as
+    before, but is counted and named in the status instead of passing as a re-send."""
+    node = _node(tmp_path)
+    _send(node, _frag(0))
+    _send(node, _frag(0))  # re-sent: the same frames
+    assert node.duplicates == 1 and node.conflicting == 0
+    other = _frag(0, frame_indices=np.array([40, 41]))
+    _send(node, other)
+    st = node.stats()
+    assert node.duplicates == 2 and st["fragments_conflicting"] == 1
+    assert "edge-1/0: stored frames 10..11, this copy 40..41" in st["last_conflict"]
+    assert node.session.acks()[-1] == ("edge-1", 0, "duplicate")  # type: ignore[union-attr]
+    node.store.close()
