@@ -889,6 +889,16 @@ class EdgeNode(Node):
                 f"{self.mode} took in {taken} of the {end.frames_sent} frames of session {end.session}"
             )
             return
+        if self.mode.startswith("peer:"):
+            # A peer's fragments are durable once the cloud has stored them, not when the peer
+            # says the session is closed: the kept frames go only then (a peer stopped meanwhile
+            # took the fragments its relay had not delivered with it, and those frames were lost).
+            why = self._wait_stored(range(self._session_start_seq(), next_seq), timeout)
+            if why is not None:
+                self._fall_back(
+                    f"{self.mode} {why} before the cloud stored its fragments of session {end.session}"
+                )
+                return
         self.fragments_remote += next_seq - self.pipeline.next_seq
         if not end_of_stream and self._last_frame is not None:
             self.pipeline.resume(
@@ -898,6 +908,34 @@ class EdgeNode(Node):
             self.pipeline.next_seq = next_seq
         self.log.info("%s closed session %d (fragments from %d)", self.mode, self.offload_session, next_seq)
         self._close_session()
+
+    def _session_start_seq(self) -> int:
+        with self._lock:
+            assert self._session_ref is not None
+            return self._session_ref[2]
+
+    def _wait_stored(self, seqs: range, timeout_s: float) -> str | None:
+        """Wait until the cloud has acknowledged every fragment in ``seqs`` (a peer relays them);
+        why the peer is gone if it went first, else None (also after ``timeout_s``: the peer,
+        still there, keeps re-sending them until they are stored)."""
+        deadline = time.time() + timeout_s
+        while True:
+            with self._lock:
+                missing = [s for s in seqs if s not in self.acked]
+            if not missing:
+                return None
+            why = self._target_gone()
+            if why is not None:
+                return why
+            if self.stop.is_set() or time.time() >= deadline:
+                self.log.warning(
+                    "%s closed the session, but the cloud has not acknowledged its fragments %s yet: "
+                    "left to the peer's re-sends",
+                    self.mode,
+                    missing[:8],
+                )
+                return None
+            time.sleep(0.05)
 
     def _stored_head(self) -> StreamHead | None:
         """Where this edge's stream stands in the cloud's store (``edge.resume_from_cloud``):

@@ -575,6 +575,85 @@ def test_a_serving_peer_stops_while_an_origin_keeps_offloading(small_scene: Path
         peer.stop.set()
 
 
+class _RelayCloud:
+    """Stores an edge's own and relayed fragments first-wins and acks them to the origin;
+    ``up`` False: down (it receives nothing; its store survives, as the cloud's SQLite does)."""
+
+    def __init__(self, bus: FakeBus, keys: Keys) -> None:
+        self.bus, self.keys, self.up = bus, keys, True
+        self.store: dict[tuple[str, int], Fragment] = {}
+        bus.subs.append((zenoh.KeyExpr(keys.fragments_all()), self._on_fragment))
+        bus.subs.append((zenoh.KeyExpr(keys.relay_fragments_all()), self._on_fragment))
+
+    def _on_fragment(self, sample: _Sample) -> None:
+        if not self.up:
+            return
+        frag = decode(sample.payload.to_bytes(), Fragment)
+        self.store.setdefault((frag.edge_id, frag.seq), frag)
+        self.bus.deliver(
+            self.keys.ack(frag.edge_id), encode(Ack(edge_id=frag.edge_id, seq=frag.seq, status="stored"))
+        )
+
+
+def test_a_peer_that_goes_after_closing_the_session_cleanly_loses_no_frame(
+    small_scene: Path, tmp_path: Path
+) -> None:
+    """The peer answers the session's end (OffloadDone) while the cloud is down, so its relayed
+    fragments are not stored yet; then it is stopped, its relay outbox with it. The edge kept
+    the session's frames until the cloud acknowledged those fragments, so it falls back and
+    makes them itself: every frame is stored (it let them go at the peer's answer before, and
+    frames 5..34 were missing while the edge reported done)."""
+    bus = FakeBus()
+    keys = Keys("local")
+    cloud = _RelayCloud(bus, keys)
+
+    def settings(node: str, serve_only: bool) -> Settings:
+        s = Settings()
+        s.edge.id = node
+        s.edge.realtime = False
+        s.edge.serve_only = serve_only
+        s.edge.dataset = str(small_scene)
+        s.edge.spill_dir = tmp_path / "spill"
+        s.edge.ack_timeout_s = 0.3
+        s.edge.params.fragment_frames = 5
+        return s
+
+    peer = EdgeNode(settings("p1", True))
+    peer.session = FakeSession(bus)  # type: ignore[assignment]
+    edge = EdgeNode(settings("edge0", False))
+    edge.placement = "peer:p1"
+    edge.session = FakeSession(bus)  # type: ignore[assignment]
+    threads = [threading.Thread(target=n.main_loop, daemon=True) for n in (peer, edge)]
+    threads[0].start()
+    time.sleep(0.3)
+    threads[1].start()
+    deadline = time.time() + 90
+    peer_gone_at = None
+    try:
+        while edge.state not in ("done", "error") and time.time() < deadline:
+            if cloud.up and peer_gone_at is None and edge.frames_done >= SMALL_FRAMES - 1:
+                cloud.up = False  # down just as the session closes
+            if not cloud.up and peer_gone_at is None and edge._done.is_set():
+                peer.stop.set()  # the peer answered the end; now it is stopped (SIGTERM)
+                threads[0].join(10)
+                bus.liveliness_change(keys.alive("p1"), alive=False)
+                peer_gone_at = time.time()
+            if peer_gone_at is not None and not cloud.up and time.time() - peer_gone_at > 0.5:
+                cloud.up = True  # back: the edge re-sends what is not acknowledged
+            time.sleep(0.005)
+        assert peer_gone_at is not None, "the scenario did not happen: the peer never answered"
+    finally:
+        edge.stop.set()
+        peer.stop.set()
+        for t in threads:
+            t.join(10)
+    assert edge.state == "done"
+    frags = [f for (e, _), f in sorted(cloud.store.items()) if e == "edge0"]
+    indices = sorted(np.concatenate([f.frame_indices for f in frags]).tolist())
+    assert indices == list(range(SMALL_FRAMES)), sorted(set(range(SMALL_FRAMES)) - set(indices))
+    assert edge.stats()["offload_fallbacks"] == 1
+
+
 def test_busy_time_is_thread_cpu_not_wall_nor_the_fragment_callback() -> None:
     """A frame's energy time is its CPU time: waiting (for the cores, here a sleep inside the
     pipeline) counts in the wall time only, and the fragment callback in neither."""
