@@ -288,6 +288,12 @@ class CloudNode(Node):
         except zenoh.ZError as e:  # the edge re-sends it, and is acked as a duplicate
             self.log.warning("ack for %s/%d not sent: %s", edge_id, seq, e)
 
+    def _add_busy(self, dt: float) -> None:
+        """Main-thread busy time, under the lock as the other threads' (a bare += beside them
+        could lose updates, and the energy figures with them)."""
+        with self._lock:
+            self.busy_s += dt
+
     def _check_duplicate(self, frag: Fragment) -> None:
         """A fragment on a stored ``(edge_id, seq)`` is a re-sent copy, or (its frames differ)
         another fragment under a seq already taken: an edge that started again from seq 0
@@ -667,7 +673,7 @@ class CloudNode(Node):
                 self.reloaded += 1
             except ValueError as e:
                 self._skip_stored(edge_id, seq, f"not fused: {e}")
-            self.busy_s += time.perf_counter() - t0
+            self._add_busy(time.perf_counter() - t0)
         try:
             ends = list(self.store.iter_ends())
         except sqlite3.DatabaseError:
@@ -702,7 +708,7 @@ class CloudNode(Node):
             optimised = None
         if optimised is not None:
             self._dirty = True
-            self.busy_s += time.perf_counter() - t0
+            self._add_busy(time.perf_counter() - t0)
             self._stage("optimise", t0)
 
     def _fragment_waits(self) -> bool:
@@ -768,7 +774,7 @@ class CloudNode(Node):
                 self.fusion.apply_job(item)
                 if sum(e.joined for e in self.fusion.edges.values()) > joined_before:
                     self._dirty = True
-            self.busy_s += time.perf_counter() - t0
+            self._add_busy(time.perf_counter() - t0)
             self._stage(
                 "apply_" + {RegisterJob: "register", TrainJob: "train"}.get(type(item), "verdict"), t0
             )
@@ -813,7 +819,7 @@ class CloudNode(Node):
             t0 = time.perf_counter()
             n = self.fusion.drain_jobs()
             joined = any(ev.success for ev in self.fusion.try_join())
-            self.busy_s += time.perf_counter() - t0
+            self._add_busy(time.perf_counter() - t0)
             if joined:
                 self._dirty = True
             if not joined and not n and not self.fusion.verify_backlog:
@@ -839,7 +845,7 @@ class CloudNode(Node):
             self.not_fused += 1
             self.last_not_fused_reason = f"{frag.edge_id}/{frag.seq}: {e}"[:500]
             self.log.error("fragment %s/%d not fused: %s", frag.edge_id, frag.seq, e)
-        self.busy_s += time.perf_counter() - t0
+        self._add_busy(time.perf_counter() - t0)
 
     def _build_mesh(self) -> None:
         with self.boost:
@@ -904,7 +910,7 @@ class CloudNode(Node):
         self.session.put(self.keys.mesh(), encode(upd))
         self._dirty = False
         self._last_mesh_t = time.time()
-        self.busy_s += time.perf_counter() - t0
+        self._add_busy(time.perf_counter() - t0)
         self._stage("mesh", t0)
         self.log.info(
             "mesh %d: %d vertices, %d triangles, edges joined %s; %d new fragments (oldest %.0f ms), "
@@ -1011,7 +1017,7 @@ class CloudNode(Node):
                 with self.boost:
                     fused = self.fusion.fuse_joined_pending(1) > 0
                 self._dirty |= fused
-                self.busy_s += time.perf_counter() - t0
+                self._add_busy(time.perf_counter() - t0)
                 self._stage("fuse_joined", t0)
             self._collect_slow()
             waiting = self.backlog() > 0
@@ -1036,7 +1042,7 @@ class CloudNode(Node):
                     t0 = time.perf_counter()
                     if self.fusion.refuse_pending(cs.refuse_budget_s, self._fragment_waits):
                         self._dirty = True
-                    self.busy_s += time.perf_counter() - t0
+                    self._add_busy(time.perf_counter() - t0)
                     self._stage("refuse", t0)
             self._feed_slow()
             with self._lock:
