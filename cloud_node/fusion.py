@@ -430,10 +430,23 @@ class CloudFusion:
         except Exception:
             # Not fused (blocks posed beyond the grid's coordinates, say): not in the map's
             # bookkeeping either, so that its frames stay out of the trajectory. (Fused into the
-            # world, where the graph step after it failed: it stays.)
+            # world, where the graph step after it failed: it stays, counted.)
             if rec.T_fused is None:
                 self._forget(em, frag.seq)
+            else:
+                self._count_in(em, frag)
             raise
+        self._count_in(em, frag)
+        if not em.joined and self.params.loop_closure and self.params.join_by_loop:
+            self._index(rec)
+            self._join_by_loop(rec)
+        self.fuse_ms.append((time.perf_counter() - t0) * 1e3)
+        if self._held and not self._resolving:  # fragments that waited for this one
+            self.resolve_held()
+        return True
+
+    def _count_in(self, em: EdgeMap, frag: Fragment) -> None:
+        """A fragment now in its map: counted, and where it ends the stream, recorded."""
         self.fragments_received += 1
         if frag.final:
             em.final_seq = frag.seq
@@ -442,13 +455,6 @@ class CloudFusion:
             # The stream goes on past its end: a camera's edge started again under the same id
             # (it numbers on after the stored fragments); complete again at its next final.
             em.final_seq = em.frames_total = None
-        if not em.joined and self.params.loop_closure and self.params.join_by_loop:
-            self._index(rec)
-            self._join_by_loop(rec)
-        self.fuse_ms.append((time.perf_counter() - t0) * 1e3)
-        if self._held and not self._resolving:  # fragments that waited for this one
-            self.resolve_held()
-        return True
 
     def _forget(self, em: EdgeMap, seq: int) -> None:
         """Undo the bookkeeping of fragment ``seq`` of ``em`` whose fusion failed."""

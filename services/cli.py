@@ -152,7 +152,7 @@ def demo(
 
     from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
     from edge_node.sources.tum import write_tum_folder
-    from services.orchestrator import check_output_dir, check_run_settings
+    from services.orchestrator import check_output_dir, check_run_settings, mark_output_dir
 
     settings = _settings(config, {"run": {"quiet": True}} if quiet else {})
     n_edges = edges or settings.run.edges
@@ -160,6 +160,7 @@ def demo(
         cfg = SyntheticConfig.from_preset(preset, frames=frames, laps=laps)
         check_run_settings(settings, frames, n_edges)
         check_output_dir(out, also=("scene",))  # (rendered into: not a folder of someone else's)
+        mark_output_dir(out)  # before rendering: a render cut short leaves the run's folder
     except ValidationError as e:
         _fail(f"invalid scene: {_validation_line(e)}")
     except ValueError as e:  # an unknown preset; the run's settings (RunConfigError); --out

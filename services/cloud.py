@@ -300,17 +300,14 @@ class CloudNode(Node):
         without the stream head (no cloud then), or a fall-back that renumbered fragments its
         offload target had also made. The first copy stays, so the frames only the new one
         holds are not in the map: counted and logged (``fragments_conflicting``), not hidden."""
-        try:
-            payload = self.store.get(frag.edge_id, frag.seq)
-            stored = None if payload is None else decode(payload, Fragment, limits=self.limits)
-        except (sqlite3.Error, OSError, ProtoError):
-            return  # (a reload counts an unreadable row)
-        if stored is None or np.array_equal(stored.frame_indices, frag.frame_indices):
+        with self._lock:  # the stored copy's last frame, known without reading it back
+            head = self._heads.get(frag.edge_id, {}).get(frag.seq)
+        last = int(frag.frame_indices[-1])
+        if head is None or head[0] == last:
             return
         self.conflicting += 1
-        a, b = stored.frame_indices, frag.frame_indices
         self.last_conflict = (
-            f"{frag.edge_id}/{frag.seq}: stored frames {a[0]}..{a[-1]}, this copy {b[0]}..{b[-1]}"
+            f"{frag.edge_id}/{frag.seq}: stored frames up to {head[0]}, this copy up to {last}"
         )
         self.log.warning("fragment %s is not the stored one: the stored copy is kept", self.last_conflict)
 
@@ -519,6 +516,9 @@ class CloudNode(Node):
     def _ingest_local(self, frag: Fragment) -> None:
         """A fragment made here from offloaded frames: stored, then fused by the main thread like
         a received one (the offload worker thread never touches the map)."""
+        mismatch = self._take_grid(frag)
+        if mismatch:  # (the offload worker fails the session: the origin re-makes its frames)
+            raise ValueError(f"fragment {frag.edge_id}/{frag.seq} made here: {mismatch}")
         payload = encode(frag, limits=self.limits)
         if self.store.put(frag.edge_id, frag.seq, payload):
             self._note_stored(frag)
@@ -527,7 +527,8 @@ class CloudNode(Node):
     def _held_next_seq(self, edge_id: str) -> int | None:
         """Resume after the fragments held for ``edge_id`` (an offload session unknown here)."""
         held = self.fusion.edges.get(edge_id)
-        return max(held.fragments) + 1 if held is not None and held.fragments else None
+        seqs = list(held.fragments) if held is not None else []  # (a copy: the main thread adds)
+        return max(seqs) + 1 if seqs else None
 
     def _offload_loop(self) -> None:
         """The offload worker thread: tracks and fuses offloaded frames into fragments.

@@ -93,6 +93,9 @@ LIVE_STOP_DRAIN_S = 5.0
 FIRST_DECISION_WAIT_S = 0.2
 # How often an offload session's end is re-sent while the target has not answered.
 END_RESEND_S = 3.0
+# How long a peer session's close waits for the cloud to acknowledge the peer's fragments
+# (normally well under a second); past it they are left to the peer's re-sends.
+PEER_STORED_WAIT_S = 10.0
 # A measured link rate this many times above or below the one last reported is a step (a link
 # falling from 100 to 2 Mbit/s): it is reported before the next frame, not at the next periodic
 # telemetry (the scheduler takes a step of its own ``step_ratio``, 3 by default, at once).
@@ -530,7 +533,8 @@ class EdgeNode(Node):
         with self._lock:
             if item is not None:
                 self.ack_rtt_ms.append((time.time() - item.last_sent) * 1e3)
-            self.acked.add(ack.seq)
+            if ack.status != "rejected":  # (a refused fragment is not durable: see _wait_stored)
+                self.acked.add(ack.seq)
             if item is None and ack.seq in self._progress:
                 self._advance_durable_locked()  # a peer's relayed fragment is now stored
 
@@ -893,7 +897,11 @@ class EdgeNode(Node):
             # A peer's fragments are durable once the cloud has stored them, not when the peer
             # says the session is closed: the kept frames go only then (a peer stopped meanwhile
             # took the fragments its relay had not delivered with it, and those frames were lost).
-            why = self._wait_stored(range(self._session_start_seq(), next_seq), timeout)
+            why = self._wait_stored(
+                range(self._session_start_seq(), next_seq), min(timeout, PEER_STORED_WAIT_S)
+            )
+            if why == "stopped":
+                return  # shutting down: the stream is left open and replayed on restart
             if why is not None:
                 self._fall_back(
                     f"{self.mode} {why} before the cloud stored its fragments of session {end.session}"
@@ -915,9 +923,10 @@ class EdgeNode(Node):
             return self._session_ref[2]
 
     def _wait_stored(self, seqs: range, timeout_s: float) -> str | None:
-        """Wait until the cloud has acknowledged every fragment in ``seqs`` (a peer relays them);
-        why the peer is gone if it went first, else None (also after ``timeout_s``: the peer,
-        still there, keeps re-sending them until they are stored)."""
+        """Wait until the cloud has acknowledged every fragment in ``seqs`` (a peer relays them):
+        None then, and after ``timeout_s`` (the peer, still there, keeps re-sending them until
+        they are stored: the edge does not stall on a cloud that is down); "stopped" on a stop;
+        else why the peer is gone (it went first)."""
         deadline = time.time() + timeout_s
         while True:
             with self._lock:
@@ -927,7 +936,9 @@ class EdgeNode(Node):
             why = self._target_gone()
             if why is not None:
                 return why
-            if self.stop.is_set() or time.time() >= deadline:
+            if self.stop.is_set():
+                return "stopped"
+            if time.time() >= deadline:
                 self.log.warning(
                     "%s closed the session, but the cloud has not acknowledged its fragments %s yet: "
                     "left to the peer's re-sends",
@@ -1351,7 +1362,8 @@ class EdgeNode(Node):
         while (stopped_live or not self.stop.is_set()) and time.time() < deadline:
             if not len(self.outbox):
                 break
-            self._serve_peers(wait_s=0.1)
+            if not self._serve_peers(wait_s=0.1) and self.stop.is_set():
+                time.sleep(0.05)  # (stopped, _serve_peers returns at once: no busy wait)
         missing = self.outbox.seqs()
         if missing:
             self.log.error("fragments never acknowledged: %s", missing)

@@ -187,7 +187,9 @@ class LocalCluster:
         order = {"edge": 0, "scheduler": 1, "cloud": 2, "router": 3}
         codes: dict[str, int | None] = {}
         in_main = threading.current_thread() is threading.main_thread()
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None
+        previous = signal.getsignal(signal.SIGINT) if in_main else None
+        if in_main:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:
             for p in sorted(self.procs, key=lambda p: order.get(p.role, 0)):
                 if p.popen.poll() is None:
@@ -203,8 +205,8 @@ class LocalCluster:
             for p in self.procs:
                 if p.popen.poll() is None:
                     p.popen.kill()
-            if in_main and previous is not None:
-                signal.signal(signal.SIGINT, previous)
+            if in_main:  # (None: a handler not set from Python; the default then)
+                signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
         return codes
 
 
@@ -285,14 +287,19 @@ def _made_by_a_run(out_dir: Path) -> bool:
     return isinstance(cfg, dict) and {"run", "edge", "cloud", "scheduler"} <= set(cfg)
 
 
-def _clear_output(out_dir: Path) -> None:
-    """Make ``out_dir``, mark it as a run's, and remove the last run's results from it."""
-    there = check_output_dir(out_dir)
+def mark_output_dir(out_dir: Path) -> None:
+    """Make ``out_dir`` and mark it as a run's (before anything is written into it)."""
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / RUN_MARKER).write_text("an edgerecon run's output folder (edgerecon run/demo clears it)\n")
     except OSError as e:
         raise RunConfigError(f"{out_dir}: cannot make or write the output folder ({e.strerror or e})") from e
+
+
+def _clear_output(out_dir: Path) -> None:
+    """Make ``out_dir``, mark it as a run's, and remove the last run's results from it."""
+    there = check_output_dir(out_dir)
+    mark_output_dir(out_dir)
     for p in there:
         if p.is_dir() and not p.is_symlink():
             shutil.rmtree(p)

@@ -542,6 +542,7 @@ def test_a_ctrl_c_while_the_services_stop_leaves_none_running(tmp_path: Path) ->
     from services.config import Settings
     from services.orchestrator import LocalCluster, _Proc
 
+    before = signal.getsignal(signal.SIGINT)
     cluster = LocalCluster(Settings(), tmp_path)
     slow_stop = (
         "import signal, sys, time; "
@@ -561,7 +562,7 @@ def test_a_ctrl_c_while_the_services_stop_leaves_none_running(tmp_path: Path) ->
             if p.popen.poll() is None:
                 p.popen.kill()
     assert codes == {"n0": 0, "n1": 0, "n2": 0}
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert signal.getsignal(signal.SIGINT) is before  # restored
 
 
 def test_demo_warns_when_its_scene_has_too_few_frames_a_lap() -> None:

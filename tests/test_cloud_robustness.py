@@ -122,6 +122,20 @@ def test_a_fragment_on_another_grid_is_rejected_not_acked_stored(tmp_path: Path)
     node.store.close()
 
 
+def test_fragments_made_here_from_offloaded_frames_take_the_same_grid_check(tmp_path: Path) -> None:
+    """The cloud's own fragments (its offload worker's) set the world's grid, or are refused on
+    another one (the worker then fails the session and the origin re-makes its frames): an edge
+    fragment that came second on another grid was acked "stored" and never fused."""
+    node = _node(tmp_path)
+    node._ingest_local(_frag(0, edge="edge-2"))  # made here: the world's grid now
+    _send(node, _frag(0, edge="edge-1", voxel_size_m=0.04, sdf_trunc_m=0.16))
+    assert node.session.acks() == [("edge-1", 0, "rejected")]  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match="made here: its grid"):
+        node._ingest_local(_frag(1, edge="edge-2", voxel_size_m=0.04, sdf_trunc_m=0.16))
+    assert node.store.count() == 1
+    node.store.close()
+
+
 def test_a_restart_takes_the_stored_grid_and_skips_a_fragment_off_it(tmp_path: Path) -> None:
     """Stored before the grid check (an older cloud): the restart refuses the off-grid fragment
     (counted, logged) and reloads the others; the world is on the first stored fragment's grid."""
@@ -251,6 +265,6 @@ def test_a_duplicate_seq_with_other_frames_is_counted_not_hidden(tmp_path: Path)
     _send(node, other)
     st = node.stats()
     assert node.duplicates == 2 and st["fragments_conflicting"] == 1
-    assert "edge-1/0: stored frames 10..11, this copy 40..41" in st["last_conflict"]
+    assert "edge-1/0: stored frames up to 11, this copy up to 41" in st["last_conflict"]
     assert node.session.acks()[-1] == ("edge-1", 0, "duplicate")  # type: ignore[union-attr]
     node.store.close()

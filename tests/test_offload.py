@@ -602,7 +602,7 @@ def test_a_peer_that_goes_after_closing_the_session_cleanly_loses_no_frame(
     fragments are not stored yet; then it is stopped, its relay outbox with it. The edge kept
     the session's frames until the cloud acknowledged those fragments, so it falls back and
     makes them itself: every frame is stored (it let them go at the peer's answer before, and
-    frames 5..34 were missing while the edge reported done)."""
+    frames 0..34 of 36 were missing while the edge reported done)."""
     bus = FakeBus()
     keys = Keys("local")
     cloud = _RelayCloud(bus, keys)
