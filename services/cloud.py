@@ -609,7 +609,7 @@ class CloudNode(Node):
         are what :meth:`_reload_fuse` fuses (after subscribing: a restarted cloud answers and
         stores while it re-fuses). A row that cannot be read, or a fragment that cannot be
         decoded or is on another grid, is logged, counted (``fragments_store_corrupt``) and
-        skipped; the others are reloaded."""
+        skipped; the others are reloaded (one whose fusion fails counts as ``not_fused``)."""
         try:
             keys = self.store.keys()
         except sqlite3.DatabaseError as e:  # not even the index: nothing to reload from
@@ -673,7 +673,7 @@ class CloudNode(Node):
                 self.fusion.add_fragment(frag)
                 self.reloaded += 1
             except ValueError as e:
-                self._skip_stored(edge_id, seq, f"not fused: {e}")
+                self._not_fused(frag, e)
             self._add_busy(time.perf_counter() - t0)
         try:
             ends = list(self.store.iter_ends())
@@ -843,10 +843,13 @@ class CloudNode(Node):
                 self._t_recv[(frag.edge_id, frag.seq)] = t_recv
                 self._dirty = True
         except ValueError as e:
-            self.not_fused += 1
-            self.last_not_fused_reason = f"{frag.edge_id}/{frag.seq}: {e}"[:500]
-            self.log.error("fragment %s/%d not fused: %s", frag.edge_id, frag.seq, e)
+            self._not_fused(frag, e)
         self._add_busy(time.perf_counter() - t0)
+
+    def _not_fused(self, frag: Fragment, e: Exception) -> None:
+        self.not_fused += 1
+        self.last_not_fused_reason = f"{frag.edge_id}/{frag.seq}: {e}"[:500]
+        self.log.error("fragment %s/%d not fused: %s", frag.edge_id, frag.seq, e)
 
     def _build_mesh(self) -> None:
         with self.boost:
