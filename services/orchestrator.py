@@ -29,6 +29,7 @@ import zenoh
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+import evaluation.report as report_files
 from edge_node.pipeline import check_fragment_room
 from edge_node.sources import SourceError, open_source
 from edge_node.sources.live import is_live_spec, replay_recording
@@ -231,22 +232,22 @@ def _alive_ids(session: zenoh.Session, keys: Keys) -> set[str]:
 RUN_MARKER = ".edgerecon-run"
 
 
-# What a run writes into its --out folder (evaluation/report.py names the report's files): the
-# next run there removes them first, so that a run that fails or is interrupted leaves no old
-# report beside its own partial results (an old store would also be reloaded into the new map).
+# What a run writes into its --out folder: the next run there removes them first, so that a
+# run that fails or is interrupted leaves no old report beside its own partial results (an old
+# store would also be reloaded into the new map).
 RUN_OUTPUTS = (
     "cloud-store",
     "run",
     "mesh.ply",
     "trajectory.txt",
-    "trajectory_edges.txt",
     "report.json",
-    "report.html",
     "cloud_stats.json",
-    "mesh_views.png",
-    "trajectory.png",
-    "stage_timing.png",
-    "network_energy.png",
+    report_files.EDGES_SIDECAR,
+    report_files.REPORT_HTML,
+    report_files.MESH_VIEWS_PNG,
+    report_files.TRAJECTORY_PNG,
+    report_files.STAGE_TIMING_PNG,
+    report_files.NETWORK_ENERGY_PNG,
 )
 
 
