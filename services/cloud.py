@@ -141,6 +141,7 @@ class CloudNode(Node):
         self._heads: dict[str, dict[int, tuple[int, np.ndarray, bool, float]]] = {}
         self._stored_ends: dict[str, int] = {}
         self._grid: tuple[float, int, float] | None = None  # see _take_grid
+        self._reloaded_ends: list[tuple[str, int, int | None]] = []  # the store's (see _reload)
         self.device = load_profile(cs.profile)
         # Frames offloaded by edges: tracked and fused here with the edge's own pipeline code.
         # (A stream-head query travels the same queue: see _on_stream_query.)
@@ -631,11 +632,12 @@ class CloudNode(Node):
             self._note_stored(frag)
             todo.append((edge_id, seq))
         try:
-            for edge_id, final_seq, _frames_total in self.store.iter_ends():
-                self._stored_ends.setdefault(edge_id, final_seq)
+            self._reloaded_ends = list(self.store.iter_ends())  # marked once the fragments are in
         except sqlite3.DatabaseError as e:
             self.store_corrupt += 1
             self.log.error("stream ends in %s unreadable (%s)", self.store.path, e)
+        for edge_id, final_seq, _frames_total in self._reloaded_ends:
+            self._stored_ends.setdefault(edge_id, final_seq)
         if todo:
             self.log.info("fragment store %s holds %d fragments: re-fusing them", self.store.path, len(todo))
         return todo
@@ -675,11 +677,7 @@ class CloudNode(Node):
             except ValueError as e:
                 self._not_fused(frag, e)
             self._add_busy(time.perf_counter() - t0)
-        try:
-            ends = list(self.store.iter_ends())
-        except sqlite3.DatabaseError:
-            ends = []  # counted by _reload
-        for edge_id, final_seq, frames_total in ends:
+        for edge_id, final_seq, frames_total in self._reloaded_ends:
             self.fusion.mark_end(edge_id, final_seq, frames_total)
         if self.reloaded:
             # Their loop candidates are queued: the slow path verifies them behind new fragments.

@@ -481,7 +481,7 @@ def load_settings(config_file: Path | None = None, overrides: dict[str, Any] | N
 NOT_SETTINGS_ENV = ("EDGERECON_IMAGE", "EDGERECON_NUMBA", "EDGERECON_DATA_DIR", "EDGERECON_DATA")
 
 
-def check_environment(environ: dict[str, str] | None = None) -> None:
+def check_environment() -> None:
     """Refuse an ``EDGERECON_*`` variable that names no setting (``EDGERECON_EDGE_ID``, one
     underscore, or a misspelt section): the settings would ignore it. Names inside a section
     are checked by the settings themselves (extra fields are forbidden)."""
@@ -489,7 +489,7 @@ def check_environment(environ: dict[str, str] | None = None) -> None:
 
     top = {name.upper() for name in Settings.model_fields}
     known = sorted(top)
-    for var in sorted(os.environ if environ is None else environ):
+    for var in sorted(os.environ):
         if not var.upper().startswith("EDGERECON_") or var.upper() in NOT_SETTINGS_ENV:
             continue
         head = var[len("EDGERECON_") :].split("__", 1)[0].upper()
