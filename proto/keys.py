@@ -134,6 +134,15 @@ class Keys:
         p = validate_segment(peer_id, "peer_id")
         return f"{self.prefix}/edge/{p}/relay/{validate_segment(origin_id, 'origin_id')}/fragment/{_seq(seq)}"
 
+    def relay_grant(self, origin_id: str) -> str:
+        """Where ``origin_id`` names the peer that may relay its stream (``RelayGrant``): under
+        its own keys, so that (access control on) no other edge can grant itself."""
+        return f"{self.prefix}/edge/{validate_segment(origin_id, 'origin_id')}/relay-grant"
+
+    def relay_grants_all(self) -> str:
+        """Every edge's relay grant (the cloud subscribes here)."""
+        return f"{self.prefix}/edge/*/relay-grant"
+
     def relay_fragments_all(self) -> str:
         """Every relayed fragment (the cloud subscribes here as well as to ``fragments_all``)."""
         return f"{self.prefix}/edge/*/relay/*/fragment/*"

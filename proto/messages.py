@@ -36,6 +36,7 @@ __all__ = [
     "OffloadDone",
     "OffloadEnd",
     "Placement",
+    "RelayGrant",
     "Role",
     "StreamHead",
     "Telemetry",
@@ -465,6 +466,27 @@ class Ack(Message):
     reason: str = ""
 
 
+class RelayGrant(Message):
+    """An edge's word on which peer may relay its stream to the cloud (``peer:<relay>``: the
+    fragments the peer fuses from its frames; ``cloud-via:<relay>``: its frames), from fragment
+    ``seq_start`` of offload session ``session``; ``relay`` None: no peer may.
+
+    Put by the edge on its own ``edge/<edge>/relay-grant``, which (access control on) no other
+    node may put: a relayed fragment or frame is taken in by the cloud only from the peer its
+    origin named. The edge puts it before its session's first frame, again every telemetry
+    interval while the session lasts (a restarted cloud holds no grant), and with ``relay``
+    None when the session ends or it falls back (a late relay of the old session is refused).
+    """
+
+    schema_name: ClassVar[str] = "edgerecon.RelayGrant"
+    schema_version: ClassVar[int] = 1
+
+    edge_id: Identifier
+    relay: Identifier | None
+    session: NonNegInt
+    seq_start: NonNegInt
+
+
 class MeshUpdate(Message):
     """Event published after each global fusion: the mesh's size and extent (not its bytes)."""
 
@@ -566,5 +588,6 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         MeshBlob,
         NodeStatus,
         StreamHead,
+        RelayGrant,
     )
 }

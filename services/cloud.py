@@ -47,6 +47,7 @@ from proto import (
     MeshUpdate,
     OffloadEnd,
     ProtoError,
+    RelayGrant,
     StreamHead,
     Telemetry,
     decode,
@@ -59,6 +60,7 @@ from scheduler.profiles import load_profile
 from services.config import Settings
 from services.offload_worker import OffloadWorkers
 from services.priority import SessionBoost
+from services.relay_gate import Held, RelayGate
 from services.runtime import BLOCK, Node, cpu_load
 
 TRACE_FRAGMENTS = 5000  # the latest fragments whose latency breakdown is kept (cloud_stats.json)
@@ -155,6 +157,10 @@ class CloudNode(Node):
         )
         self.frames_rejected = 0
         self.frames_via_peer = 0  # offloaded frames a peer forwarded (cloud-via:<peer>)
+        # Relayed samples are taken in only from the peer their origin names (services.relay_gate).
+        self.relay_gate = RelayGate()
+        self._relay_lock = threading.Lock()
+        self.grants_refused = 0  # relay grants that did not decode, or came on another edge's key
         self.refine_history: list[dict] = []
         self.busy_s = 0.0  # time spent fusing, registering and meshing (for the energy model)
         self._lock = threading.Lock()
@@ -197,16 +203,73 @@ class CloudNode(Node):
         self._ingest_fragment(sample, key, edge_id, seq, t_recv)
 
     def _on_relay_fragment(self, sample: zenoh.Sample) -> None:
-        """A fragment a peer edge fused from frames another edge offloaded to it (``peer:``)."""
+        """A fragment a peer edge fused from frames another edge offloaded to it (``peer:``):
+        taken in if its origin named that peer (``_relay_in``)."""
         key = str(sample.key_expr)
         t_recv = time.time()
         try:
-            _site, _peer_id, edge_id, seq = parse_relay_fragment_key(key)
+            _site, peer_id, edge_id, seq = parse_relay_fragment_key(key)
         except ProtoError as e:
             self._reject(key, str(e), None)
             return
-        # Acked to the origin edge, whose stream it belongs to (the peer listens there too).
-        self._ingest_fragment(sample, key, edge_id, seq, t_recv)
+        data = sample.payload.to_bytes()
+        self._relay_in(Held(peer_id, edge_id, seq, key, (data, t_recv), len(data)))
+
+    # -- relays: only from the peer the origin names --------------------------------------------
+    def _on_relay_grant(self, sample: zenoh.Sample) -> None:
+        """An edge names the peer that may relay its stream (``RelayGrant``): the relayed samples
+        held for it are taken in now, in the order they came."""
+        key = str(sample.key_expr)
+        try:
+            grant = decode(self._unseal(key, sample.payload.to_bytes()), RelayGrant, limits=self.limits)
+            if key != self.keys.relay_grant(grant.edge_id):
+                raise ProtoError(f"it names {grant.edge_id}, whose grants come on its own key")
+        except ProtoError as e:
+            self.grants_refused += 1
+            self.unauthenticated += isinstance(e, SealingError)
+            self.log.warning("refused relay grant on %s: %s", key, e)
+            return
+        with self._relay_lock:
+            old = self.relay_gate.grants.get(grant.edge_id)
+            if old is None or (old.relay, old.session) != (grant.relay, grant.session):
+                self.log.info(
+                    "%s: relay %s (session %d, fragments from %d)",
+                    grant.edge_id,
+                    grant.relay or "by no peer",
+                    grant.session,
+                    grant.seq_start,
+                )
+            self._relay_hand_on(self.relay_gate.grant(grant))
+
+    def _relay_in(self, h: Held) -> None:
+        with self._relay_lock:
+            ready, refused = self.relay_gate.offer(h)
+            self._relay_hand_on(ready)
+            if refused is not None:
+                self._relay_refused([refused])
+
+    def _expire_relays(self) -> None:
+        """Refuse the relayed samples whose grant did not come in time (a forger's, or a late
+        one of a session its origin has ended)."""
+        with self._relay_lock:
+            self._relay_refused(self.relay_gate.expire())
+
+    def _relay_refused(self, refused: list[Held]) -> None:
+        for h in refused:  # no ack: a forged relay must not make the true peer drop a good one
+            n = self.relay_gate.refused
+            if n <= 10 or n % 100 == 0:
+                self.log.warning("refused relay (%d so far): %s", n, self.relay_gate.last_refused)
+            if h.seq is None:
+                self.frames_rejected += 1
+
+    def _relay_hand_on(self, ready: list[Held]) -> None:
+        """Take allowed relayed samples in (under ``_relay_lock``: a session's frames in order)."""
+        for h in ready:
+            data, t_recv = h.item
+            if h.seq is None:
+                self._frames_in(h.key, data)
+            else:  # acked to the origin edge, whose stream it belongs to (the peer listens too)
+                self._ingest_data(data, h.key, h.origin, h.seq, t_recv)
 
     def _unseal(self, key: str, data: bytes) -> bytes:
         """The plain payload of a sample on ``key``; raises ``SealingError`` for one that does not
@@ -236,15 +299,16 @@ class CloudNode(Node):
         _set_thread_nice(self.settings.cloud.fast_path_nice)
 
     def _ingest_fragment(self, sample: zenoh.Sample, key: str, edge_id: str, seq: int, t_recv: float) -> None:
+        self._ingest_data(sample.payload.to_bytes(), key, edge_id, seq, t_recv)
+
+    def _ingest_data(self, data: bytes, key: str, edge_id: str, seq: int, t_recv: float) -> None:
         self._fast_thread()
         with self.boost:
-            self._ingest_fragment_inner(sample, key, edge_id, seq, t_recv)
+            self._ingest_fragment_inner(data, key, edge_id, seq, t_recv)
 
-    def _ingest_fragment_inner(
-        self, sample: zenoh.Sample, key: str, edge_id: str, seq: int, t_recv: float
-    ) -> None:
+    def _ingest_fragment_inner(self, sealed: bytes, key: str, edge_id: str, seq: int, t_recv: float) -> None:
         try:
-            data = self._unseal(key, sample.payload.to_bytes())
+            data = self._unseal(key, sealed)
         except SealingError as e:
             # No "rejected" ack: a forged sample must not make the edge drop a good fragment.
             self.unauthenticated += 1
@@ -484,10 +548,18 @@ class CloudNode(Node):
 
     # -- offloaded frames ---------------------------------------------------------------------
     def _on_frames(self, sample: zenoh.Sample) -> None:
-        self._fast_thread()
         key = str(sample.key_expr)
+        parts = key.split("/")
+        if len(parts) == 8 and parts[5] == "relay":  # a peer forwards them (cloud-via:<peer>)
+            data = sample.payload.to_bytes()
+            self._relay_in(Held(parts[4], parts[6], None, key, (data, 0.0), len(data)))
+            return
+        self._frames_in(key, sample.payload.to_bytes())
+
+    def _frames_in(self, key: str, sealed: bytes) -> None:
+        self._fast_thread()
         try:
-            data = self._unseal(key, sample.payload.to_bytes())
+            data = self._unseal(key, sealed)
             msg = decode(data, (FramePacket, OffloadEnd), limits=self.limits)
         except ProtoError as e:
             self.frames_rejected += 1
@@ -965,6 +1037,7 @@ class CloudNode(Node):
             s.declare_subscriber(self.keys.relay_fragments_all(), self._on_relay_fragment),
             s.declare_subscriber(self.keys.frames_all(), self._on_frames),
             s.declare_subscriber(self.keys.relay_frames_all(), self._on_frames),
+            s.declare_subscriber(self.keys.relay_grants_all(), self._on_relay_grant),
             s.declare_queryable(self.keys.mesh(), self._on_mesh_query),
             s.declare_queryable(self.keys.control(self.node_id, "finalize"), self._on_finalize),
             s.declare_queryable(self.keys.stream_heads_all(), self._on_stream_query),
@@ -980,6 +1053,7 @@ class CloudNode(Node):
         self.fusion.prepare_grid(grid, self.settings.cloud.grid_initial_blocks)
         interval = self.settings.cloud.mesh_interval_s
         self.every(self.settings.telemetry_interval_s, self._telemetry)
+        self.every(1.0, self._expire_relays)
         worker = threading.Thread(target=self._offload_loop, daemon=True, name="cloud-offload")
         worker.start()
         slow = threading.Thread(target=self._slow_loop, daemon=True, name="cloud-slow-path")
@@ -1100,6 +1174,11 @@ class CloudNode(Node):
             "frames_offloaded_stale": self.workers.stale_packets,
             "offload_fragments_failed": self.workers.fragments_failed,
             "frames_offloaded_via_peer": self.frames_via_peer,
+            # Relayed fragments and frames not from the peer their origin named (see relay_gate).
+            "relays_refused": self.relay_gate.refused,
+            "last_relay_refused": self.relay_gate.last_refused,
+            "relays_held": len(self.relay_gate.held),
+            "relay_grants_refused": self.grants_refused,
             "offload_frame_ms_p50": float(np.median(self.workers.frame_ms))
             if self.workers.frame_ms
             else None,

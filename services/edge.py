@@ -66,6 +66,7 @@ from proto import (
     OffloadEnd,
     OffloadProgress,
     ProtoError,
+    RelayGrant,
     StreamHead,
     Telemetry,
     decode,
@@ -366,6 +367,9 @@ class EdgeNode(Node):
         # cloud-via:<peer>: the relaying peer went away (the cloud did not); from then on the
         # session's messages go to the cloud directly, over our own uplink (``_relayed``).
         self._relay_lost = threading.Event()
+        # The peer this edge last named to the cloud as its relay (RelayGrant; see _sync_grant).
+        self._granted: str | None = None
+        self._grant_lock = threading.Lock()
         self.frames_replayed = 0
         self.offload_fallbacks = 0
         self.last_offload_fallback = ""  # why the last offload session was taken back here
@@ -772,6 +776,39 @@ class EdgeNode(Node):
         not lost); once it is lost they go to the cloud directly."""
         return parse_via(self.mode) is not None and not self._relay_lost.is_set()
 
+    def _relay_wanted(self) -> str | None:
+        """The peer that relays this edge's stream now: ``peer:<p>`` fuses and relays its
+        fragments, ``cloud-via:<p>`` forwards its frames until it is lost."""
+        peer = parse_peer(self.mode)
+        if peer is not None:
+            return peer
+        return parse_via(self.mode) if self._relayed() else None
+
+    def _sync_grant(self, *, refresh: bool = False, force: bool = False) -> None:
+        """Tell the cloud which peer may relay this edge's stream (``RelayGrant``; the cloud
+        takes relayed samples from that peer only): when it changes, with ``force``, and with
+        ``refresh`` again while a peer relays (a restarted cloud has no grant)."""
+        if self.session is None:
+            return
+        with self._grant_lock:  # (the main thread and the telemetry thread): the latest wins
+            want = self._relay_wanted()
+            if not force and want == self._granted and not (refresh and want is not None):
+                return
+            with self._lock:
+                start = self._session_ref[2] if self._session_ref is not None else self.pipeline.next_seq
+            session = self.offload_session
+            grant = RelayGrant(edge_id=self.node_id, relay=want, session=session, seq_start=start)
+            key = self.keys.relay_grant(self.node_id)
+            payload = self._seal(key, encode(grant, limits=self.limits))
+            try:
+                self.session.put(key, payload, congestion_control=BLOCK)
+            except zenoh.ZError as e:  # (re-sent by the next refresh while a peer relays)
+                self.log.warning("relay grant (%s) not sent: %s", want or "none", e)
+                return
+            with self._lock:
+                self.bytes_sent += len(payload)
+            self._granted = want
+
     def _frames_key(self) -> str:
         peer, via = parse_peer(self.mode), parse_via(self.mode)
         if via is not None and self._relayed():
@@ -810,6 +847,7 @@ class EdgeNode(Node):
             self._target_lost.set()
         if parse_via(target) in self._targets_down:
             self._relay_lost.set()
+        self._sync_grant()  # before the first frame: the cloud takes its relay from that peer only
         if self._last_frame is not None:
             ref = encode_frame(
                 self._last_frame,
@@ -1018,6 +1056,7 @@ class EdgeNode(Node):
             self._progress.clear()
             self._durable = None
             self._session_ref = None
+        self._sync_grant()
         for seq in self.replay.seqs():
             self.replay.ack(seq)
         self.switches += 1
@@ -1031,6 +1070,7 @@ class EdgeNode(Node):
             session = self.offload_session
             # From here on that session's progress is ignored: nothing kept is let go under us.
             self.mode = "local"
+        self._sync_grant()  # the peer's late relays of the session are refused from now on
         assert ref is not None
         kept = sorted(self.replay.seqs())
         if durable is not None:
@@ -1184,6 +1224,7 @@ class EdgeNode(Node):
 
     def _telemetry(self) -> None:
         self._check_scheduler()
+        self._sync_grant(refresh=True)
         # The first frame (no tracking, lazy initialisation) is not a measure of the others.
         recent = (self.local_ms[1:] if len(self.local_ms) > 1 else self.local_ms)[-30:]
         served = self.peer_workers.steady_frame_ms[-30:]
@@ -1261,6 +1302,8 @@ class EdgeNode(Node):
         for shaper in (self.shaper, self.lan_shaper):
             if shaper is not None:
                 shaper.start()
+        # No peer relays this edge's stream yet (one its last run named is refused from now on).
+        self._sync_grant(force=True)
         # A peer that only serves measures its uplink too: it may forward frames to the cloud.
         self._probe_links()
         head = self._stored_head()

@@ -607,6 +607,7 @@ def build_report(
             "optimisations",
             "frames_offloaded_received",
             "frames_offloaded_via_peer",
+            "relays_refused",
             "offload_frame_ms_p50",
             "refine_history",
             "busy_s",

@@ -23,7 +23,9 @@ what the router forwards to the peer, so each grant below has both halves:
   for another edge (``edge/*/peer/E/forward``, placement ``cloud-via:E``) and its peers'
   session-closed messages (``edge/*/peer/E/done``); a peer publishes relayed fragments and
   forwarded frames under its own key (``edge/E/relay/<origin>/fragment/<seq>``,
-  ``edge/E/relay/<origin>/frames``), so the put rule stays "own keys only";
+  ``edge/E/relay/<origin>/frames``), so the put rule stays "own keys only", and the cloud
+  takes them only from the peer the origin names on its own ``edge/<origin>/relay-grant``
+  (``services.relay_gate``): no edge can write into another's stream through its relay keys;
 - only the scheduler puts ``decision/*`` (and it reads every ``telemetry/*``);
 - only the cloud puts ``ack/*`` and ``mesh`` and serves the ``mesh`` and ``control/<cloud>/*``
   queryables (it reads every ``edge/**``);

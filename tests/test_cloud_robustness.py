@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from proto import Ack, Fragment, OffloadDone, OffloadEnd, decode, encode
+from proto import Ack, Fragment, OffloadDone, OffloadEnd, RelayGrant, decode, encode
 from proto.errors import ProtoError
 from proto.keys import MAX_SEQ, parse_fragment_key
 from services.cloud import CloudNode
@@ -267,4 +267,65 @@ def test_a_duplicate_seq_with_other_frames_is_counted_not_hidden(tmp_path: Path)
     assert node.duplicates == 2 and st["fragments_conflicting"] == 1
     assert "edge-1/0: stored frames up to 11, this copy up to 41" in st["last_conflict"]
     assert node.session.acks()[-1] == ("edge-1", 0, "duplicate")  # type: ignore[union-attr]
+    node.store.close()
+
+
+def test_a_relay_is_taken_only_from_the_peer_its_origin_named(tmp_path: Path) -> None:
+    """Access control lets a peer put only under its own keys, and it relays another edge's
+    fragments under ``edge/<peer>/relay/<origin>/...``: any edge could write into any stream
+    that way. Now the origin names its relay on its own ``relay-grant`` key, and the cloud
+    holds a relayed fragment until that grant comes, refuses one from another peer (no ack: the
+    true peer must not drop a good one) and, after the origin revokes, the peer's late ones."""
+    node = _node(tmp_path)
+    sess = node.session
+    clock = [0.0]
+    node.relay_gate.clock = lambda: clock[0]
+    keys = node.keys
+
+    def relay(peer: str, seq: int) -> None:
+        key = keys.relay_fragment(peer, "edge-1", seq)
+        node._on_relay_fragment(_Sample(encode(_frag(seq)), key))  # type: ignore[arg-type]
+
+    def grant(relay_id: str | None, seq_start: int, on: str = "edge-1") -> None:
+        g = RelayGrant(edge_id="edge-1", relay=relay_id, session=1, seq_start=seq_start)
+        node._on_relay_grant(_Sample(encode(g), keys.relay_grant(on)))  # type: ignore[arg-type]
+
+    relay("p1", 0)  # before its grant (the grant and the relay travel different ways): held
+    assert node.store.count() == 0 and sess.acks() == [] and node.stats()["relays_held"] == 1  # type: ignore[union-attr]
+    grant("p1", 0, on="edge-2")  # edge-2 granting for edge-1: refused
+    assert node.grants_refused == 1 and node.store.count() == 0
+    grant("p1", 0)
+    assert node.store.count() == 1 and sess.acks() == [("edge-1", 0, "stored")]  # type: ignore[union-attr]
+    relay("p1", 1)  # granted: straight in
+    relay("p9", 2)  # a forger's: held, then refused without an ack
+    clock[0] += 5.0
+    node._expire_relays()
+    st = node.stats()
+    assert st["relays_refused"] == 1 and "granted p1 from fragment 0" in st["last_relay_refused"]
+    assert node.store.count() == 2 and ("edge-1", 2, "rejected") not in sess.acks()  # type: ignore[union-attr]
+    grant(None, 3)  # the session ended: p1's late relay is not taken any more
+    relay("p1", 3)
+    clock[0] += 5.0
+    node._expire_relays()
+    assert node.stats()["relays_refused"] == 2 and node.store.count() == 2
+    assert [a[1] for a in sess.acks()] == [0, 1]  # type: ignore[union-attr]
+    node.store.close()
+
+
+def test_frames_forwarded_through_a_peer_wait_for_the_grant_and_keep_their_order(tmp_path: Path) -> None:
+    """``cloud-via:<peer>``: the forwarded frames (and the session's end) are the origin's
+    session; held until its grant names that peer, they reach the offload worker in order."""
+    node = _node(tmp_path)
+    end = OffloadEnd(edge_id="edge-1", session=4, frames_sent=0)
+    key = node.keys.relay_frames("p1", "edge-1")
+    other = OffloadEnd(edge_id="edge-1", session=5, frames_sent=0)
+    node._on_frames(_Sample(encode(end), key))  # type: ignore[arg-type]
+    node._on_frames(_Sample(encode(other), key))  # type: ignore[arg-type]
+    assert node.frames_inbox.qsize() == 0
+    g = RelayGrant(edge_id="edge-1", relay="p1", session=4, seq_start=0)
+    node._on_relay_grant(_Sample(encode(g), node.keys.relay_grant("edge-1")))  # type: ignore[arg-type]
+    assert [node.frames_inbox.get_nowait().session for _ in range(2)] == [4, 5]
+    # Its own frames need no grant.
+    node._on_frames(_Sample(encode(end), node.keys.frames("edge-1")))  # type: ignore[arg-type]
+    assert node.frames_inbox.qsize() == 1
     node.store.close()

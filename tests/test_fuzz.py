@@ -42,6 +42,7 @@ from proto import (
     OffloadEnd,
     OffloadProgress,
     ProtoError,
+    RelayGrant,
     SchemaMismatch,
     StreamHead,
     Telemetry,
@@ -65,6 +66,7 @@ TYPES: tuple[type[Message], ...] = (
     OffloadDone,
     OffloadProgress,
     StreamHead,
+    RelayGrant,
 )
 #: Hypothesis examples per property (and per type, but for the envelope property).
 EXAMPLES = {"round_trip": 100, "bytes": 250, "fields": 300, "envelope": 600}
@@ -284,6 +286,8 @@ stream_heads = st.one_of(
     ),
 )
 
+relay_grants = st.builds(RelayGrant, edge_id=ids, relay=st.none() | ids, session=nonneg, seq_start=nonneg)
+
 MESSAGES: dict[type[Message], st.SearchStrategy[Message]] = {
     Fragment: fragments(),
     FramePacket: frame_packets(),
@@ -297,6 +301,7 @@ MESSAGES: dict[type[Message], st.SearchStrategy[Message]] = {
     OffloadDone: offload_dones,
     OffloadProgress: offload_progress,
     StreamHead: stream_heads,
+    RelayGrant: relay_grants,
 }
 assert set(MESSAGES) == set(TYPES)
 
@@ -400,6 +405,13 @@ def random_message(cls: type[Message], rng: np.random.Generator) -> Message:
             last_frame_index=int(rng.integers(0, 10**6)) if n else None,
             T_edge_cam_last=_rng_pose(rng) if n else None,
             final=bool(n) and bool(rng.integers(0, 2)),
+        )
+    if cls is RelayGrant:
+        return RelayGrant(
+            edge_id=_rng_id(rng),
+            relay=_maybe(rng, _rng_id(rng)),
+            session=int(rng.integers(0, 10**6)),
+            seq_start=int(rng.integers(0, 10**6)),
         )
     if cls is Telemetry:
         return Telemetry(

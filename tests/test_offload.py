@@ -26,7 +26,7 @@ from edge_node.pipeline import EdgeParams
 from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
 from edge_node.sources.tum import write_tum_folder
 from evaluation import ate, read_tum_trajectory
-from proto import Ack, Fragment, FramePacket, Keys, OffloadEnd, OffloadProgress, decode, encode
+from proto import Ack, Fragment, FramePacket, Keys, OffloadEnd, OffloadProgress, RelayGrant, decode, encode
 from services.config import Settings
 from services.edge import EdgeNode
 from services.offload_worker import OffloadWorkers
@@ -595,24 +595,17 @@ class _RelayCloud:
         )
 
 
-def test_a_peer_that_goes_after_closing_the_session_cleanly_loses_no_frame(
-    small_scene: Path, tmp_path: Path
-) -> None:
-    """The peer answers the session's end (OffloadDone) while the cloud is down, so its relayed
-    fragments are not stored yet; then it is stopped, its relay outbox with it. The edge kept
-    the session's frames until the cloud acknowledged those fragments, so it falls back and
-    makes them itself: every frame is stored (it let them go at the peer's answer before, and
-    frames 0..34 of 36 were missing while the edge reported done)."""
-    bus = FakeBus()
-    keys = Keys("local")
-    cloud = _RelayCloud(bus, keys)
+def _start_peer_pair(
+    bus: FakeBus, scene_dir: Path, tmp_path: Path
+) -> tuple[EdgeNode, EdgeNode, list[threading.Thread]]:
+    """A serving peer p1 and edge0 offloading to it (``peer:p1``), both running on ``bus``."""
 
     def settings(node: str, serve_only: bool) -> Settings:
         s = Settings()
         s.edge.id = node
         s.edge.realtime = False
         s.edge.serve_only = serve_only
-        s.edge.dataset = str(small_scene)
+        s.edge.dataset = str(scene_dir)
         s.edge.spill_dir = tmp_path / "spill"
         s.edge.ack_timeout_s = 0.3
         s.edge.params.fragment_frames = 5
@@ -627,6 +620,61 @@ def test_a_peer_that_goes_after_closing_the_session_cleanly_loses_no_frame(
     threads[0].start()
     time.sleep(0.3)
     threads[1].start()
+    return peer, edge, threads
+
+
+def test_an_edge_names_its_relaying_peer_before_its_first_frame_and_revokes_it_after(
+    small_scene: Path, tmp_path: Path
+) -> None:
+    """The cloud takes a peer's relayed fragments only while their origin names that peer on its
+    own key (services/relay_gate.py): the edge says "no peer" at its start, names p1 before it
+    sends p1 its first frame, and says "no peer" again once the session is closed."""
+    bus = FakeBus()
+    keys = Keys("local")
+    cloud = _RelayCloud(bus, keys)
+    seen: list[tuple[str, str | None]] = []
+    frames_key = zenoh.KeyExpr(keys.peer_frames("edge0", "p1"))
+    bus.subs.append(
+        (
+            zenoh.KeyExpr(keys.relay_grants_all()),
+            lambda smp: seen.append((str(smp.key_expr), decode(smp.payload.to_bytes(), RelayGrant).relay)),
+        )
+    )
+    bus.subs.append((frames_key, lambda smp: seen.append(("frame", None))))
+    peer, edge, threads = _start_peer_pair(bus, small_scene, tmp_path)
+    try:
+        deadline = time.time() + 60
+        while edge.state not in ("done", "error") and time.time() < deadline:
+            time.sleep(0.02)
+    finally:
+        edge.stop.set()
+        peer.stop.set()
+        for t in threads:
+            t.join(10)
+    assert edge.state == "done" and edge.stats()["offload_fallbacks"] == 0
+    grants = [(k, r) for k, r in seen if k != "frame"]
+    assert {k for k, _ in grants} == {keys.relay_grant("edge0"), keys.relay_grant("p1")}
+    mine = [(i, r) for i, (k, r) in enumerate(seen) if k == keys.relay_grant("edge0")]
+    frame_at = [i for i, (k, _) in enumerate(seen) if k == "frame"]
+    assert mine[0][1] is None and mine[-1][1] is None, mine  # "no peer" at its start and at the end
+    named = [i for i, r in mine if r == "p1"]
+    assert named and named[0] < frame_at[0] and mine[-1][0] > frame_at[-1], (mine, frame_at)
+    frags = [f for (e, _), f in sorted(cloud.store.items()) if e == "edge0"]
+    assert sorted(np.concatenate([f.frame_indices for f in frags]).tolist()) == list(range(SMALL_FRAMES))
+
+
+def test_a_peer_that_goes_after_closing_the_session_cleanly_loses_no_frame(
+    small_scene: Path, tmp_path: Path
+) -> None:
+    """The peer answers the session's end (OffloadDone) while the cloud is down, so its relayed
+    fragments are not stored yet; then it is stopped, its relay outbox with it. The edge kept
+    the session's frames until the cloud acknowledged those fragments, so it falls back and
+    makes them itself: every frame is stored (it let them go at the peer's answer before, and
+    frames 0..34 of 36 were missing while the edge reported done)."""
+    bus = FakeBus()
+    keys = Keys("local")
+    cloud = _RelayCloud(bus, keys)
+    peer, edge, threads = _start_peer_pair(bus, small_scene, tmp_path)
     deadline = time.time() + 90
     peer_gone_at = None
     try:
@@ -776,6 +824,7 @@ def test_live_switch_peer_then_local(scene: Path, tmp_path: Path) -> None:  # no
         assert s1["frames_to_peer"] == 0 and s1["peer_frames_served"] == s0["frames_to_peer"]
         assert s1["relayed_fragments"] > 0 and s1["relay_unacked"] == 0
         assert final.stats["frames_offloaded_received"] == 0  # nothing went to the cloud
+        assert final.stats["relays_refused"] == 0 and final.stats["relays_held"] == 0  # edge0 named edge1
         _check_complete(bench, final)  # every frame once, every fragment fused once
         assert _ate(bench, scene) < 0.05
     finally:

@@ -318,7 +318,7 @@ def test_peer_placement_end_to_end_and_bench_json(tmp_path: Path) -> None:
     assert e0["frames_to_peer"] > 15 and e0["placement_switches"] >= 1 and e0["offload_errors"] == 0
     assert e1["peer_frames_served"] == e0["frames_to_peer"] and e1["relayed_fragments"] > 0
     assert report["cloud"]["fragments_fused"] == report["cloud"]["fragments_stored"] == e0["fragments"]
-    assert report["cloud"]["fragments_duplicate"] == 0
+    assert report["cloud"]["fragments_duplicate"] == 0 and report["cloud"]["relays_refused"] == 0
     # The emulated uplink is what the edge measured (from its real transfers): never above it
     # (an unlimited loopback measures Gbit/s), and below it only by the put's own time on a
     # loaded host (35.6 of 50 Mbit/s seen once in CI).
@@ -355,6 +355,7 @@ def test_cloud_via_peer_end_to_end_sealed(tmp_path: Path) -> None:
     report = run_local(s, str(scene), tmp_path / "run", n_edges=2)
     e0, e1, cloud = report["per_edge"]["edge0"], report["per_edge"]["edge1"], report["cloud"]
     assert cloud["sealing"] is True and cloud["payloads_unauthenticated"] == 0
+    assert cloud["relays_refused"] == 0  # edge0 named edge1 its relay (RelayGrant), sealed too
     assert e0["frames_via_peer"] == e0["frames_offloaded"] > 15 and e0["frames_to_peer"] == 0
     assert e0["offload_errors"] == 0 and e0["offload_fallbacks"] == 0
     assert e1["peer_frames_served"] == 0 and e1["relayed_fragments"] == 0  # forwarded, not fused

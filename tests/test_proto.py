@@ -234,6 +234,8 @@ def all_messages() -> list[proto.Message]:
         proto.StreamHead(
             edge_id="edge-1", next_seq=7, last_frame_index=139, T_edge_cam_last=np.eye(4), final=True
         ),
+        proto.RelayGrant(edge_id="edge-1", relay="edge-2", session=3, seq_start=12),
+        proto.RelayGrant(edge_id="edge-1", relay=None, session=3, seq_start=12),
     ]
 
 
