@@ -989,6 +989,8 @@ class Scheduler:
         self._better_since: dict[tuple[str, str], float] = {}
         self.switches = 0
         self.switch_backs = 0
+        # Edges the last decide() could not price (why): left out of that round, the rest decided.
+        self.unpriced: dict[str, str] = {}
 
     # -- observations ------------------------------------------------------------------------
     def _smooth(self, old: float, new: float, dt_s: float) -> float:
@@ -1095,11 +1097,19 @@ class Scheduler:
         _finite("now_s", now_s, minimum=-math.inf)
         self._drop_stale(now_s)
         targets = self._usable_targets()
-        edges = sorted(self._edges.values(), key=lambda e: e.edge_id)
-        options = [
-            options_for(e, targets, self.weights, max_latency_s=self.max_latency_s, relays=self.relays)
-            for e in edges
-        ]
+        edges: list[EdgeObservation] = []
+        options: list[list[OptionCost]] = []
+        self.unpriced = {}
+        for e in sorted(self._edges.values(), key=lambda e: e.edge_id):
+            try:
+                opts = options_for(
+                    e, targets, self.weights, max_latency_s=self.max_latency_s, relays=self.relays
+                )
+            except ValueError as exc:  # (CostModelError) a value too extreme to price: not the others
+                self.unpriced[e.edge_id] = str(exc)
+                continue
+            edges.append(e)
+            options.append(opts)
         gates = [self._gate(e, opts, now_s) for e, opts in zip(edges, options, strict=True)]
         cands = [self._candidates(e, opts, gate) for e, opts, gate in zip(edges, options, gates, strict=True)]
         spare = {t.target_id: t.spare_fps for t in targets}

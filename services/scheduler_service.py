@@ -53,6 +53,25 @@ BENCH_FRAME_PX = 320 * 240
 # 59 frames of the synthetic room each). Above 320x240 it does not grow: tracking and fusion run
 # at most 320 px wide (``track_width_px``, ``integrate_width_px``; 52.3 ms at 640x480).
 FRAME_PX_EXPONENT = 0.45
+# Measured values are priced within these bounds: a rate of 1e-305 bit/s (finite, so the schema
+# takes it) made one edge's transfer time infinite, and that raised out of every decision round.
+MIN_RATE_BPS = 1e3
+MAX_FRAME_S = 3600.0
+# Telemetry of a node whose liveliness token went is ignored for this long (samples it sent
+# before it went arrive after the DELETE and made a dead cloud a target again, timed as fresh);
+# a node still reporting after it is alive (its token's return went unheard), as is one whose
+# token comes back.
+LOST_QUIET_S = 3.0
+
+
+def _rate(value: float | None, default: float | None) -> float | None:
+    """A measured rate to price with (0 or None: not measured, ``default``), at least MIN_RATE_BPS."""
+    return max(MIN_RATE_BPS, value) if value else default
+
+
+def _exec_s(tel: Telemetry, task: str) -> float:
+    """A measured time in seconds (0: not measured), at most MAX_FRAME_S."""
+    return min(MAX_FRAME_S, tel.exec_ms.get(task, 0.0) / 1e3)
 
 
 def _round_trip_s(tel: Telemetry) -> float:
@@ -60,8 +79,8 @@ def _round_trip_s(tel: Telemetry) -> float:
     tc-shaped uplink), else the time from a fragment's put to its acknowledgement (which also
     holds the fragment's transfer and the cloud's store), else 0."""
     if tel.router_rtt_ms is not None:
-        return tel.router_rtt_ms / 1e3
-    return (tel.rtt_ms or 0.0) / 1e3
+        return min(MAX_FRAME_S, tel.router_rtt_ms / 1e3)
+    return min(MAX_FRAME_S, (tel.rtt_ms or 0.0) / 1e3)
 
 
 def _prior_frame_s(prof: DeviceProfile, frame_px: int | None = None) -> float:
@@ -90,6 +109,10 @@ class SchedulerNode(Node):
         )
         self.limits = settings.limits()
         self._profiles: dict[str, DeviceProfile] = {}
+        self._bad_profiles: dict[str, str] = {}  # profile names that did not load, and why
+        self._lost: dict[str, float] = {}  # nodes whose token went, and when (LOST_QUIET_S)
+        self.telemetry_after_lost = 0
+        self._unpriced_warned: dict[str, str] = {}
         # Pixels a frame of each edge with frames left, and the targets priced by the prior
         # (no frame measured yet) with their last telemetry: see _refresh_priors.
         self._edge_px: dict[str, int] = {}
@@ -115,13 +138,25 @@ class SchedulerNode(Node):
         self._last_mapped_s: dict[str, float] = {}  # each node's latest sample, on our clock
         self._clock_warned: set[str] = set()  # named in the log (again after it was lost)
 
-    def _profile(self, name: str) -> DeviceProfile | None:
-        if name not in self._profiles:
-            try:
-                self._profiles[name] = load_profile(name)
-            except ProfileError as e:
-                self.log.warning("unknown device profile %r: %s", name, e)
-                return None
+    def _profile(self, name: str, node_id: str) -> DeviceProfile | None:
+        """The named profile (a shipped one, or a TOML file on this scheduler's host); one that
+        does not load is named in the log once, and its node is not scheduled."""
+        if name in self._profiles:
+            return self._profiles[name]
+        if name in self._bad_profiles:
+            return None
+        try:
+            self._profiles[name] = load_profile(name)
+        except (ProfileError, OSError, ValueError) as e:  # (a file unreadable, or not text)
+            self._bad_profiles[name] = str(e)
+            self.log.warning(
+                "%s's device profile %r does not load here: %s (it is not scheduled; a profile file "
+                "must be on the scheduler's host too, at the same path)",
+                node_id,
+                name,
+                e,
+            )
+            return None
         return self._profiles[name]
 
     def _our_time(self, node_id: str, stamp_s: float) -> float:
@@ -163,13 +198,18 @@ class SchedulerNode(Node):
             self.log.warning("refused telemetry on %s: %s", sample.key_expr, e)
             return
         self.telemetry_received += 1
-        with self._lock:  # (the clock windows are dropped under it when a node is lost)
-            tel = tel.model_copy(update={"unix_s": self._our_time(tel.node_id, tel.unix_s)})
-        prof = self._profile(tel.profile)
+        prof = self._profile(tel.profile, tel.node_id)
         if prof is None:
             return
         try:
-            with self._lock:
+            with self._lock:  # (a node lost meanwhile is forgotten under it: not re-added after)
+                lost_s = self._lost.get(tel.node_id)
+                if lost_s is not None:
+                    if time.time() - lost_s < LOST_QUIET_S:
+                        self.telemetry_after_lost += 1  # sent before its token went
+                        return
+                    del self._lost[tel.node_id]  # it goes on reporting: it is alive
+                tel = tel.model_copy(update={"unix_s": self._our_time(tel.node_id, tel.unix_s)})
                 if tel.role == "edge":
                     # A new edge waits for its first decision (services.edge): decide at once.
                     if tel.frames_left != 0 and tel.node_id not in self.policy.edges:
@@ -238,7 +278,7 @@ class SchedulerNode(Node):
         throttled, so it measures slow); only a device that has measured nothing yet gets the
         bench host's frame time scaled by its profile's relative speed.
         """
-        frame_s = tel.exec_ms.get("frame", 0.0) / 1e3 or _prior_frame_s(prof, tel.frame_px)
+        frame_s = _exec_s(tel, "frame") or _prior_frame_s(prof, tel.frame_px)
         frame_bytes = tel.offload_frame_bytes or DEFAULT_FRAME_BYTES
         frag_bpf = tel.fragment_bytes_per_frame
         if frag_bpf is None:
@@ -251,12 +291,12 @@ class SchedulerNode(Node):
             current_frequency_hz=prof.top_level.frequency_hz,
             frame_bytes_offload=frame_bytes,
             fragment_bytes_per_frame=frag_bpf,
-            link_rate_bps=tel.link_rate_bps or DEFAULT_LINK_BPS,
+            link_rate_bps=_rate(tel.link_rate_bps, DEFAULT_LINK_BPS),
             rtt_s=_round_trip_s(tel),
             battery_pct=tel.battery_pct,
             unix_s=tel.unix_s,
-            t_encode_s=tel.exec_ms.get("encode", 0.0) / 1e3,
-            lan_rate_bps=tel.lan_rate_bps,
+            t_encode_s=_exec_s(tel, "encode"),
+            lan_rate_bps=_rate(tel.lan_rate_bps, None),
         )
 
     @staticmethod
@@ -267,7 +307,7 @@ class SchedulerNode(Node):
         only while it fused locally offered an edge that offloaded because it could not keep up
         as a peer, and the assignment then made it fuse its own frames and two others' (4 edges
         on this host: one of them served two while its own camera dropped 216 of 240 frames)."""
-        frame_s = tel.exec_ms.get("frame", 0.0) / 1e3 or _prior_frame_s(prof, prior_px)
+        frame_s = _exec_s(tel, "frame") or _prior_frame_s(prof, prior_px)
         own_busy = tel.frames_left != 0  # None: a live camera, which has no last frame
         return TargetObservation(
             target_id=tel.node_id,
@@ -276,16 +316,16 @@ class SchedulerNode(Node):
             capacity_fps=1.0 / max(frame_s, 1e-3),
             load_fps=(tel.fps_target or 30.0) if own_busy else 0.0,
             # Frames reach a peer over the local network; the origin's side of it is measured.
-            link_rate_bps=tel.lan_rate_bps or 1e9,
+            link_rate_bps=_rate(tel.lan_rate_bps, 1e9),
             t_exec_s_per_frame=frame_s,
             unix_s=tel.unix_s,
             # What it can forward frames to the cloud over (cloud-via:<id>): measured, or none.
-            uplink_bps=tel.link_rate_bps or None,
+            uplink_bps=_rate(tel.link_rate_bps, None),
         )
 
     @staticmethod
     def _cloud_obs(tel: Telemetry, prof: DeviceProfile, prior_px: int | None = None) -> TargetObservation:
-        per_frame_s = tel.exec_ms.get("frame", 0.0) / 1e3
+        per_frame_s = _exec_s(tel, "frame")
         # No offloaded frame measured yet: the bench host's frame time scaled by the profile.
         if per_frame_s <= 0:
             per_frame_s = _prior_frame_s(prof, prior_px)
@@ -301,14 +341,18 @@ class SchedulerNode(Node):
         )
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
-        """A node's liveliness token went away: forget it now and decide again at once."""
-        if sample.kind != zenoh.SampleKind.DELETE:
-            return
+        """A node's liveliness token went away: forget it now and decide again at once (and take
+        no telemetry from it for LOST_QUIET_S, or until its token is back)."""
         try:
             node_id = node_id_from_key(str(sample.key_expr))
         except ProtoError:
             return
+        if sample.kind != zenoh.SampleKind.DELETE:
+            with self._lock:
+                self._lost.pop(node_id, None)
+            return
         with self._lock:
+            self._lost[node_id] = time.time()
             known = node_id in self.policy.targets or node_id in self.policy.edges
             self.policy.remove_target(node_id)
             self.policy.remove_edge(node_id)
@@ -375,6 +419,11 @@ class SchedulerNode(Node):
         with self._lock:
             decisions = self.policy.decide(now)
             held = self.policy.edges
+            unpriced = dict(self.policy.unpriced)
+        for eid, why in unpriced.items():
+            if self._unpriced_warned.get(eid) != why:
+                self._unpriced_warned[eid] = why
+                self.log.warning("%s not decided: its telemetry cannot be priced (%s)", eid, why)
         for eid, d in decisions.items():
             self._log_decision(d, held.get(eid))
             last = self._last_sent.get(eid)
@@ -471,6 +520,10 @@ class SchedulerNode(Node):
             "placement_changes": self.changes,
             "placement_switch_backs": self.policy.switch_backs,
             "nodes_lost": self.nodes_lost,
+            # Samples a node sent before its token went, arriving after (ignored: LOST_QUIET_S).
+            "telemetry_after_lost": self.telemetry_after_lost,
+            "edges_unpriced": dict(self.policy.unpriced),
+            "profiles_not_loaded": dict(self._bad_profiles),
             "placements": dict(self.placements),
             # The DVFS level chosen for each edge's local work and its modelled energy per frame
             # period against the top level (None while offloading). The edges report their

@@ -12,7 +12,7 @@ import random
 import shutil
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import pytest
 
@@ -1335,6 +1335,7 @@ def test_telemetry_is_retimed_to_the_schedulers_clock_so_an_edge_whose_clock_is_
     # A lost node is forgotten with its clock: warned about again if it comes back off.
     node._on_liveliness(SimpleNamespace(kind=zenoh.SampleKind.DELETE, key_expr=node.keys.alive("behind")))
     assert "behind" not in node.stats()["telemetry_clock_offset_s"]
+    node._on_liveliness(SimpleNamespace(kind=zenoh.SampleKind.PUT, key_expr=node.keys.alive("behind")))
     send("behind", t0 + 8 - 3620.0)
     assert len([r for r in caplog.records if "clock is" in r.getMessage()]) == 3
 
@@ -1599,3 +1600,109 @@ def _edge_telemetry(**kw: object) -> Telemetry:
         **kw,
     }
     return Telemetry(**fields)  # type: ignore[arg-type]
+
+
+class _TelSample:
+    def __init__(self, tel: Telemetry) -> None:
+        import zenoh
+
+        from proto import encode
+
+        self.key_expr = "t"
+        self.payload = zenoh.ZBytes(encode(tel))
+
+
+def _clocked_scheduler(monkeypatch: pytest.MonkeyPatch) -> tuple[Any, list[float]]:
+    """A SchedulerNode whose service clock is ``now[0]``."""
+    from types import SimpleNamespace
+
+    import services.scheduler_service as service
+    from services.config import Settings
+    from services.scheduler_service import SchedulerNode
+
+    now = [1_000_000.0]
+    real = service.time
+
+    class Clock(SimpleNamespace):
+        def __getattr__(self, name: str) -> object:
+            return getattr(real, name)
+
+    monkeypatch.setattr(service, "time", Clock(time=lambda: now[0]))
+    return SchedulerNode(Settings()), now
+
+
+def test_telemetry_sent_before_a_nodes_token_went_does_not_bring_it_back(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The cloud's last report arrives just after its liveliness DELETE: it used to make the
+    dead cloud a target again, timed as fresh (its clock window went with it), for
+    stale_after_s. Now a lost node's telemetry is ignored for LOST_QUIET_S, or until its token
+    is back; one that goes on reporting past that is alive."""
+    from types import SimpleNamespace
+
+    import zenoh
+
+    from services.scheduler_service import LOST_QUIET_S
+
+    node, now = _clocked_scheduler(monkeypatch)
+    t0 = now[0]
+
+    def cloud(stamp_s: float) -> None:
+        tel = _edge_telemetry(node_id="cloud", role="cloud", profile="cloud-gpu-server", unix_s=stamp_s)
+        node._on_telemetry(_TelSample(tel))
+
+    def token(alive: bool) -> None:
+        kind = zenoh.SampleKind.PUT if alive else zenoh.SampleKind.DELETE
+        node._on_liveliness(SimpleNamespace(kind=kind, key_expr=node.keys.alive("cloud")))
+
+    cloud(t0)
+    assert "cloud" in node.policy.targets
+    now[0] = t0 + 3.0
+    token(alive=False)
+    assert "cloud" not in node.policy.targets
+    now[0] = t0 + 3.05
+    cloud(t0 + 2.9)  # sent before it went
+    assert "cloud" not in node.policy.targets and node.stats()["telemetry_after_lost"] == 1
+    now[0] = t0 + 3.0 + LOST_QUIET_S + 0.1
+    cloud(now[0])  # still reporting: alive after all (its token's return went unheard)
+    assert "cloud" in node.policy.targets
+    token(alive=False)
+    token(alive=True)  # back: its telemetry counts at once
+    cloud(now[0])
+    assert "cloud" in node.policy.targets
+
+
+def test_one_edges_unpriceable_telemetry_does_not_stop_the_others_decisions() -> None:
+    """A finite but absurd measured rate (1e-305 bit/s) is priced at MIN_RATE_BPS; an edge the
+    cost model still cannot price is left out of the round (named in the status), and the
+    others are decided (one such edge used to fail every round for every edge)."""
+    from services.config import Settings
+    from services.scheduler_service import MIN_RATE_BPS, SchedulerNode
+
+    node = SchedulerNode(Settings())
+    node._on_telemetry(_TelSample(_edge_telemetry(node_id="bad", link_rate_bps=1e-305, frames_left=9)))
+    node._on_telemetry(_TelSample(_edge_telemetry(node_id="good", frames_left=9)))
+    assert node.policy.edges["bad"].link_rate_bps == MIN_RATE_BPS
+    node.policy.update_edge(make_edge("worse", t_exec_local_s=1e308, unix_s=100.0))
+    decided = node.policy.decide(101.0)
+    assert {"bad", "good"} <= set(decided) and "worse" not in decided
+    assert "worse" in node.stats()["edges_unpriced"]
+
+
+def test_a_profile_the_scheduler_cannot_load_is_named_once(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A profile file the scheduler's host lacks, or that is not text: named in the log once
+    (not every second), listed in the status; a binary file no longer raises out of the callback."""
+    from services.config import Settings
+    from services.scheduler_service import SchedulerNode
+
+    binary = tmp_path / "board.toml"
+    binary.write_bytes(b"\xff\xfe\x00 not text")
+    node = SchedulerNode(Settings())
+    for _ in range(3):
+        for name in ("/nonexistent/board.toml", str(binary)):
+            node._on_telemetry(_TelSample(_edge_telemetry(profile=name, frames_left=9)))
+    warned = [r.getMessage() for r in caplog.records if "does not load here" in r.getMessage()]
+    assert len(warned) == 2 and node.policy.edges == {}
+    assert set(node.stats()["profiles_not_loaded"]) == {"/nonexistent/board.toml", str(binary)}
