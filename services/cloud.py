@@ -62,6 +62,7 @@ from services.offload_worker import OffloadWorkers
 from services.priority import SessionBoost
 from services.relay_gate import Held, RelayGate
 from services.runtime import BLOCK, Node, cpu_load
+from services.samples import Samples
 
 TRACE_FRAGMENTS = 5000  # the latest fragments whose latency breakdown is kept (cloud_stats.json)
 #: Waits before each further try to read a backlogged fragment the store failed to give back
@@ -135,7 +136,7 @@ class CloudNode(Node):
         self._dirty = False
         self._last_mesh_t = 0.0
         self._pending_since: list[float] = []  # receive times of fragments not yet in a mesh
-        self.fragment_to_mesh_ms: list[float] = []
+        self.fragment_to_mesh_ms = Samples()  # (the latest SAMPLES_KEPT fragments' kept)
         self._finalize: list[zenoh.Query] = []
         self._ends: list[tuple[str, int, int | None]] = []  # replayed stream ends (see _ingest_fragment)
         # What each stored fragment ends with (its last frame's index and pose, final or not)
@@ -176,7 +177,7 @@ class CloudNode(Node):
         self._last_opt_t = 0.0
         self._stats_t = 0.0
         self._t_recv: dict[tuple[str, int], float] = {}  # receipt time of fragments not yet meshed
-        self.fragment_to_world_mesh_ms: list[float] = []
+        self.fragment_to_world_mesh_ms = Samples()
         self.slow_busy_s = 0.0
         self.stage_s: dict[str, dict[str, float]] = {}  # main-thread time per stage (cloud_stats.json)
         self.trace: dict[tuple[str, int], list[float]] = {}  # per fragment, see _enqueue
@@ -653,7 +654,7 @@ class CloudNode(Node):
             frames_behind=0,
             exec_ms={"fragment": float(np.mean(self.fusion.fuse_ms[-20:])) if self.fusion.fuse_ms else 0.0}
             | (
-                {"frame": float(np.mean(self.workers.steady_packet_ms[-30:]))}
+                {"frame": float(np.mean(self.workers.steady_packet_ms.last(30)))}
                 if self.workers.steady_packet_ms
                 else {}
             ),
@@ -952,7 +953,8 @@ class CloudNode(Node):
         now = time.time()
         n_new = len(self._pending_since)
         worst_ms = max(((now - t) * 1e3 for t in self._pending_since), default=0.0)
-        self.fragment_to_mesh_ms.extend((now - t) * 1e3 for t in self._pending_since)
+        for t in self._pending_since:
+            self.fragment_to_mesh_ms.append((now - t) * 1e3)
         self._pending_since.clear()
         for tr in list(self.trace.values()):  # (a copy: the ingest thread adds to it)
             if len(tr) == 4:
@@ -1148,8 +1150,8 @@ class CloudNode(Node):
 
     def stats(self) -> dict[str, Any]:
         f = self._fusion_stats
-        lat = np.asarray(self.fragment_to_mesh_ms) if self.fragment_to_mesh_ms else None
-        wlat = np.asarray(self.fragment_to_world_mesh_ms) if self.fragment_to_world_mesh_ms else None
+        lat = np.asarray(self.fragment_to_mesh_ms.values()) if self.fragment_to_mesh_ms else None
+        wlat = np.asarray(self.fragment_to_world_mesh_ms.values()) if self.fragment_to_world_mesh_ms else None
         wall_s = time.time() - self.started_unix_s
         d = self.device
         busy = min(self.busy_s, wall_s)
@@ -1179,7 +1181,7 @@ class CloudNode(Node):
             "last_relay_refused": self.relay_gate.last_refused,
             "relays_held": len(self.relay_gate.held),
             "relay_grants_refused": self.grants_refused,
-            "offload_frame_ms_p50": float(np.median(self.workers.frame_ms))
+            "offload_frame_ms_p50": float(np.median(self.workers.frame_ms.values()))
             if self.workers.frame_ms
             else None,
             "offload_sessions_open": len(self.workers.sessions),

@@ -80,6 +80,7 @@ from services.config import Settings
 from services.offload_worker import OffloadWorkers
 from services.outbox import Outbox
 from services.runtime import BLOCK, Node, cpu_load
+from services.samples import Samples
 from services.tcpinfo import DeliveryRate, endpoint_ports, is_loopback_endpoint
 
 # Size of the link probes an edge sends once at start (large enough to be timed).
@@ -109,6 +110,8 @@ LINK_STEP_SAMPLES = 2
 # the router are read (services/tcpinfo.py), and how long the start-up probe waits for one.
 KERNEL_RATE_SAMPLE_S = 0.25
 KERNEL_RATE_PROBE_WAIT_S = 1.0
+# Stored seqs an edge remembers before it lets go of those below its open session's first.
+ACKED_KEPT = 4096
 
 
 class LinkError(ValueError):
@@ -296,11 +299,16 @@ class EdgeNode(Node):
         self.bytes_sealed = 0
         self._lock = threading.Lock()
         self.outbox = Outbox(es.outbox_memory_bytes, es.spill_dir / es.id)
+        # The seqs the cloud has stored, from _acked_floor on (those below are let go: no session
+        # asks for them again); _acked_below counts the ones let go.
         self.acked: set[int] = set()
+        self._acked_floor = 0
+        self._acked_below = 0
+        self._acked_prune_at = ACKED_KEPT
         self.bytes_sent = 0
         self.fragment_bytes = 0
         self.resends = 0
-        self.ack_rtt_ms: list[float] = []
+        self.ack_rtt_ms = Samples()
         self.link_rate_bps: float | None = None
         self._rate_samples: list[float] = []
         rate = es.link_rate_limit_bps or (es.link_rate_schedule[0][1] if es.link_rate_schedule else None)
@@ -363,6 +371,7 @@ class EdgeNode(Node):
         self._progress: dict[int, tuple[int, np.ndarray]] = {}  # fragment seq -> (packets before, T)
         self._durable: tuple[int, int, np.ndarray] | None = None  # (packets before, next seq, T)
         self._targets_down: set[str] = set()
+        self._down_at: dict[str, float] = {}  # when each node's liveliness token last went
         self._target_lost = threading.Event()
         # cloud-via:<peer>: the relaying peer went away (the cloud did not); from then on the
         # session's messages go to the cloud directly, over our own uplink (``_relayed``).
@@ -374,9 +383,10 @@ class EdgeNode(Node):
         self.offload_fallbacks = 0
         self.last_offload_fallback = ""  # why the last offload session was taken back here
         self.fragments_remote = 0
-        self.local_ms: list[float] = []  # per local frame, throttle stall included
-        self.offload_ms: list[float] = []  # per offloaded frame: encoding (compute) only
-        self.frame_latency_ms: list[float] = []  # per frame: local work, or encode + uplink
+        # Per-event times (services.samples: the count and sum of all, the latest ones kept).
+        self.local_ms = Samples()  # per local frame, throttle stall included
+        self.offload_ms = Samples()  # per offloaded frame: encoding (compute) only
+        self.frame_latency_ms = Samples()  # per frame: local work, or encode + uplink
         self.switches = 0
         self.offload_errors = 0
         # As a peer: frames other edges offload here, fused with the cloud's worker code.
@@ -384,7 +394,7 @@ class EdgeNode(Node):
         self.peer_workers = OffloadWorkers(
             es.params, self._relay, self.log, max_fragment_bytes=settings.fragment_bytes_limit()
         )
-        self.peer_ms: list[float] = []  # per served message, throttle stall included
+        self.peer_ms = Samples()  # per served message, throttle stall included
         self.relay_outboxes: dict[str, Outbox] = {}
         self.relayed_fragments = 0
         self.relay_bytes = 0
@@ -532,15 +542,32 @@ class EdgeNode(Node):
             return
         if ack.status == "rejected":
             self.log.error("cloud rejected fragment %d: %s", ack.seq, ack.reason)
-        self._targets_down.discard(self.settings.cloud.id)  # it answered: it is up
         item = self.outbox.ack(ack.seq)
+        if item is not None and item.last_sent > self._down_at.get(self.settings.cloud.id, 0.0):
+            # It answered a fragment sent after its token went: it is up (its token's return may
+            # go unheard). A late ack of one sent before does not revive a cloud that went.
+            self._targets_down.discard(self.settings.cloud.id)
         with self._lock:
             if item is not None:
                 self.ack_rtt_ms.append((time.time() - item.last_sent) * 1e3)
-            if ack.status != "rejected":  # (a refused fragment is not durable: see _wait_stored)
-                self.acked.add(ack.seq)
+            if ack.status != "rejected" and ack.seq >= self._acked_floor:
+                self.acked.add(ack.seq)  # (a refused fragment is not durable: see _wait_stored)
+                if len(self.acked) > self._acked_prune_at:
+                    self._prune_acked_locked()
             if item is None and ack.seq in self._progress:
                 self._advance_durable_locked()  # a peer's relayed fragment is now stored
+
+    def _prune_acked_locked(self) -> None:
+        """Let go of the stored seqs below the open session's first (or, with none open, below
+        the next fragment's) and below every fragment still awaiting its ack: only a session's
+        own seqs are asked about again, and an ack below them all is a repeated one."""
+        floor = self._session_ref[2] if self._session_ref is not None else self.pipeline.next_seq
+        floor = min(floor, min(self.outbox.seqs(), default=floor))
+        old = [s for s in self.acked if s < floor]
+        self.acked.difference_update(old)
+        self._acked_below += len(old)
+        self._acked_floor = max(self._acked_floor, floor)
+        self._acked_prune_at = len(self.acked) + ACKED_KEPT
 
     def _advance_durable_locked(self) -> None:
         """Move the session's durable point to its latest fragment that the cloud holds, and let
@@ -563,7 +590,10 @@ class EdgeNode(Node):
         except ProtoError:
             return
         if sample.kind == zenoh.SampleKind.DELETE:
+            self._down_at[node_id] = time.time()
             self._targets_down.add(node_id)
+            if node_id == self.settings.scheduler.id:
+                self.decision_seq = -1  # the next scheduler's numbers start from its own clock
             if node_id == self._target_node(self.mode):
                 self.log.warning("offload target %s lost its liveliness", node_id)
                 self._target_lost.set()
@@ -816,8 +846,11 @@ class EdgeNode(Node):
         return self.keys.frames(self.node_id) if peer is None else self.keys.peer_frames(self.node_id, peer)
 
     def _switch(self, want: str) -> None:
-        """Change where the work runs, through local (a remote session is closed first)."""
+        """Change where the work runs, through local (a remote session is closed first): one
+        placement switch, cloud -> peer included (a fall-back on the way is counted apart)."""
         t0 = time.time()
+        if want != self.mode:
+            self.switches += 1
         if self.mode != "local":
             self._end_offload(end_of_stream=False)
         if want != "local":
@@ -861,7 +894,6 @@ class EdgeNode(Node):
             self._pending_seq_start = None
         else:
             self._pending_seq_start = start
-        self.switches += 1
         self.log.info(
             "offloading frames to %s (session %d, fragments from %d)", target, self.offload_session, start
         )
@@ -1059,7 +1091,6 @@ class EdgeNode(Node):
         self._sync_grant()
         for seq in self.replay.seqs():
             self.replay.ack(seq)
-        self.switches += 1
 
     def _fall_back(self, why: str) -> None:
         """The target is gone: resume locally from the session's last durable point and
@@ -1206,6 +1237,10 @@ class EdgeNode(Node):
         offload session, but it reported no frames left, so the scheduler has forgotten it)."""
         last = self.last_decision_unix_s
         timeout = self.settings.edge.decision_timeout_s
+        if last is not None and time.time() - last > timeout and self.decision_seq >= 0:
+            # A scheduler started again numbers its decisions from its own clock, which may be
+            # behind its predecessor's: its next decision is taken whatever its number.
+            self.decision_seq = -1
         if self.placement != "local" and last is not None and time.time() - last > timeout:
             ended = self.t_run_end is not None or (
                 self.frames_total is not None and self.frames_seen >= self.frames_total
@@ -1226,18 +1261,18 @@ class EdgeNode(Node):
         self._check_scheduler()
         self._sync_grant(refresh=True)
         # The first frame (no tracking, lazy initialisation) is not a measure of the others.
-        recent = (self.local_ms[1:] if len(self.local_ms) > 1 else self.local_ms)[-30:]
-        served = self.peer_workers.steady_frame_ms[-30:]
+        n_local = len(self.local_ms)
+        recent = self.local_ms.last(min(30, n_local - 1) if n_local > 1 else n_local)
+        served = self.peer_workers.steady_frame_ms.last(30)
         exec_ms: dict[str, float] = {}
         if recent:
             exec_ms["frame"] = float(np.mean(recent))
         elif served:  # an idle peer: how long the frames it fused for others took
             exec_ms["frame"] = float(np.mean(served)) / self.throttle.share
         if self.offload_ms:
-            exec_ms["offload_frame"] = float(np.mean(self.offload_ms[-30:]))
+            exec_ms["offload_frame"] = float(np.mean(self.offload_ms.last(30)))
         if self.offload_encode_ms is not None:
             exec_ms["encode"] = self.offload_encode_ms
-        n_local = len(self.local_ms)
         tel = Telemetry(
             node_id=self.node_id,
             role="edge",
@@ -1248,7 +1283,7 @@ class EdgeNode(Node):
             frames_behind=self._frames_behind(),
             exec_ms=exec_ms,
             link_rate_bps=self.link_rate_bps,
-            rtt_ms=float(np.median(self.ack_rtt_ms[-10:])) if self.ack_rtt_ms else None,
+            rtt_ms=float(np.median(self.ack_rtt_ms.last(10))) if self.ack_rtt_ms else None,
             router_rtt_ms=self.router_rtt_ms,
             battery_pct=self.settings.edge.battery_pct,
             bytes_sent=self.bytes_sent,
@@ -1361,6 +1396,7 @@ class EdgeNode(Node):
             if why is not None:
                 t0 = time.time()
                 self._fall_back(f"{self.mode} {why}")
+                self.switches += 1  # (also in offload_fallbacks)
                 self._pace_offset_s += time.time() - t0
             # The stream's last frame is fused here, so that its final fragment is ours.
             # A camera's stream that goes on after a restart is posed here first: an offload
@@ -1434,17 +1470,17 @@ class EdgeNode(Node):
         # T_exec is CPU time, not wall time: several emulated devices share this host's cores, and
         # a stretch of compute's wall time grows with whatever else runs at the same moment (see
         # services.offload_worker). The wall figure (throttle stalls included) is kept beside.
-        t_exec_wall_s = (sum(self.local_ms) + sum(self.offload_ms) + sum(self.peer_ms)) / 1e3 + self.seal_s
+        t_exec_wall_s = (self.local_ms.total + self.offload_ms.total + self.peer_ms.total) / 1e3 + self.seal_s
         # (Not capped at wall_s: an idle peer's own run ends at once, its serving goes on after.)
         t_exec_s = self.exec_cpu_s + self.forward_cpu_s
         t_idle_s = max(0.0, wall_s - t_exec_s)
         d = self.device
         energy_j = d.p_idle_w * t_idle_s + d.p_active_w * t_exec_s + d.radio_j_per_byte * self.bytes_sent
-        lat = self.frame_latency_ms
+        lat = self.frame_latency_ms.values()  # (the latest SAMPLES_KEPT frames')
         ms = np.asarray(lat) if lat else np.zeros(1)
         unacked = len(self.outbox)
         with self._lock:
-            acked = len(self.acked)
+            acked = len(self.acked) + self._acked_below
         return {
             "frames_total": self.frames_total,
             "frames_done": self.frames_done,
@@ -1504,7 +1540,7 @@ class EdgeNode(Node):
             "lan_rate_bps": self.lan_rate_bps,
             "cpu_share": self.throttle.share,
             "cpu_stalled_s": self.throttle.stalled_s,
-            "ack_rtt_ms_p50": float(np.median(self.ack_rtt_ms)) if self.ack_rtt_ms else None,
+            "ack_rtt_ms_p50": float(np.median(self.ack_rtt_ms.values())) if self.ack_rtt_ms else None,
             "placement": self.placement,
             "decisions_received": self.decisions_received,
             "scheduler_fallbacks": self.fallbacks,

@@ -37,6 +37,7 @@ import numpy as np
 from edge_node.offload import FrameDecodeError, decode_frame
 from edge_node.pipeline import EdgeParams, EdgePipeline
 from proto import Fragment, FramePacket, OffloadDone, OffloadEnd, OffloadProgress
+from services.samples import Samples
 
 WARMUP_PACKETS = 2  # a session's first packets, left out of the frame time a node reports
 
@@ -93,12 +94,12 @@ class OffloadWorkers:
         self.stale_packets = 0  # packets of a session older than the one open for their origin
         self.fragments_failed = 0  # fragments on_fragment refused (their frames go back to the origin)
         self.packets_failed = 0  # packets whose tracking or fusion raised (likewise)
-        self.frame_ms: list[float] = []  # wall ms per tracked-and-fused frame (latency)
+        self.frame_ms = Samples()  # wall ms per tracked-and-fused frame (latency)
         # The same and the wall ms per whole packet (decoding too), leaving out each session's
         # first WARMUP_PACKETS: a session's start (its pipeline made, the first step seeded from
         # features) is not what its frames cost. What this node reports as its frame time.
-        self.steady_frame_ms: list[float] = []
-        self.steady_packet_ms: list[float] = []
+        self.steady_frame_ms = Samples()
+        self.steady_packet_ms = Samples()
         self.busy_s = 0.0  # thread CPU seconds of decoding, tracking and fusing (energy)
         self.last_busy_s = 0.0
         self.wall_busy_s = 0.0
@@ -212,9 +213,10 @@ class OffloadWorkers:
             self.packets_failed += 1
             return None
         self._background_cpu_s += w.pipeline.stats.background_cpu_s - bg0
-        self.frame_ms.append((time.perf_counter() - t0) * 1e3)
+        frame_ms = (time.perf_counter() - t0) * 1e3
+        self.frame_ms.append(frame_ms)
         if pkt.seq >= WARMUP_PACKETS:
-            self.steady_frame_ms.append(self.frame_ms[-1])
+            self.steady_frame_ms.append(frame_ms)
         for frag in frags:
             if not self._hand_on(w, edge_id, frag):
                 return None

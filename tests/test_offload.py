@@ -850,7 +850,81 @@ def test_reported_frame_time_leaves_out_each_sessions_first_packets(small_scene:
     assert len(workers.frame_ms) == 2 * n
     assert len(workers.steady_frame_ms) == len(workers.steady_packet_ms) == 2 * (n - WARMUP_PACKETS)
     # The packet time holds the frame's own time and its decoding.
-    assert all(p >= f for p, f in zip(workers.steady_packet_ms, workers.steady_frame_ms, strict=True))
+    pairs = zip(workers.steady_packet_ms.values(), workers.steady_frame_ms.values(), strict=True)
+    assert all(p >= f for p, f in pairs)
+
+
+def _offline_edge(scene_dir: Path, tmp_path: Path) -> tuple[EdgeNode, FakeBus]:
+    s = Settings()
+    s.edge.dataset = str(scene_dir)
+    s.edge.spill_dir = tmp_path / "spill"
+    edge = EdgeNode(s)
+    bus = FakeBus()
+    edge.session = FakeSession(bus)  # type: ignore[assignment]
+    return edge, bus
+
+
+def _ack(edge: EdgeNode, seq: int) -> None:
+    ack = Ack(edge_id=edge.node_id, seq=seq, status="stored")
+    edge._on_ack(_Sample(edge.keys.ack(edge.node_id), encode(ack)))  # type: ignore[arg-type]
+
+
+def _liveliness(edge: EdgeNode, alive: bool, node: str = "cloud") -> None:
+    kind = zenoh.SampleKind.PUT if alive else zenoh.SampleKind.DELETE
+    edge._on_liveliness(_Sample(edge.keys.alive(node), b"", kind))  # type: ignore[arg-type]
+
+
+def test_a_late_ack_does_not_bring_back_a_cloud_whose_token_went(small_scene: Path, tmp_path: Path) -> None:
+    """An ack in flight when the cloud's token goes arrives after the DELETE: it used to take
+    the cloud out of the edge's targets-down set, so the edge offloaded to the dead cloud and
+    its main loop waited offload_done_timeout_s (60 s) for the session's end. Only an answer to
+    a fragment sent after the DELETE (or the token's return) brings the cloud back."""
+    edge, _bus = _offline_edge(small_scene, tmp_path)
+    edge.placement = "cloud"
+    assert edge._wanted_mode() == "cloud"
+    edge.outbox.add(0, "k/0", b"x", time.time())
+    time.sleep(0.01)
+    _liveliness(edge, alive=False)
+    assert edge._wanted_mode() == "local"
+    _ack(edge, 0)  # sent before the DELETE: late
+    assert edge._wanted_mode() == "local" and edge.stats()["fragments_acked"] == 1
+    time.sleep(0.01)
+    edge.outbox.add(1, "k/1", b"x", time.time())  # (re-)sent after it, and answered: up
+    _ack(edge, 1)
+    assert edge._wanted_mode() == "cloud"
+    _liveliness(edge, alive=False)
+    _liveliness(edge, alive=True)  # the token's return
+    assert edge._wanted_mode() == "cloud"
+
+
+def test_an_edge_remembers_a_bounded_number_of_stored_seqs(small_scene: Path, tmp_path: Path) -> None:
+    """The seqs the cloud stored are asked about only within an offload session: past
+    ACKED_KEPT those below the next fragment's are let go (the count stays whole)."""
+    from services.edge import ACKED_KEPT
+
+    edge, _bus = _offline_edge(small_scene, tmp_path)
+    n = ACKED_KEPT + 100
+    for seq in range(n):
+        edge.outbox.add(seq, f"k/{seq}", b"x", time.time())
+        edge.pipeline.next_seq = seq + 1
+        _ack(edge, seq)
+    assert len(edge.acked) <= ACKED_KEPT and edge.stats()["fragments_acked"] == n
+    _ack(edge, 3)  # a repeated ack of one let go: not counted again
+    assert edge.stats()["fragments_acked"] == n
+    edge.local_ms.append(5.0)
+    assert edge.stats()["energy_model"]["t_exec_wall_s"] >= 0.005
+
+
+def test_a_switch_from_the_cloud_to_a_peer_counts_once(small_scene: Path, tmp_path: Path) -> None:
+    """placement_switches counted cloud -> peer twice (the session's close and the next
+    one's start); a switch is one change of where the frames go."""
+    edge, _bus = _offline_edge(small_scene, tmp_path)
+    ends: list[bool] = []
+    edge._end_offload = lambda end_of_stream: (ends.append(end_of_stream), edge._close_session())  # type: ignore[method-assign]
+    for want in ("cloud", "peer:p1", "local"):
+        edge._switch(want)
+        assert edge.mode == want
+    assert edge.stats()["placement_switches"] == 3 and ends == [False, False]
 
 
 class _HeadSession(FakeSession):
@@ -943,3 +1017,38 @@ def make_stored(seq: int) -> Fragment:
     from tests.test_proto import make_fragment
 
     return make_fragment(seq=seq, final=False, frames_total=None)
+
+
+def test_a_restarted_scheduler_whose_clock_is_behind_is_followed(small_scene: Path, tmp_path: Path) -> None:
+    """Decisions are numbered from the scheduler's clock at its start and an edge takes only
+    a number above the last it took: one started again on a host whose clock is behind was
+    ignored for hours. Its predecessor's token going, or decision_timeout_s without a
+    decision taken, lets the next decision in whatever its number."""
+    from proto import Decision
+
+    edge, _bus = _offline_edge(small_scene, tmp_path)
+
+    def decide(placement: str, seq: int) -> None:
+        d = Decision(
+            edge_id=edge.node_id,
+            placement=placement,
+            seq=seq,
+            unix_s=time.time(),
+            reason="test",
+            costs={},
+            dvfs_level=None,
+            frequency_hz=None,
+        )
+        edge._on_decision(_Sample(edge.keys.decision(edge.node_id), encode(d)))  # type: ignore[arg-type]
+
+    decide("cloud", 1_800_000_000_000)
+    decide("local", 1_799_999_990_000)  # an older number: ignored, as a late decision is
+    assert edge.placement == "cloud"
+    _liveliness(edge, alive=False, node=edge.settings.scheduler.id)
+    decide("local", 1_799_999_990_000)  # the next scheduler, 10 s behind
+    assert edge.placement == "local"
+    decide("cloud", 1_799_999_990_001)
+    edge.last_decision_unix_s = time.time() - edge.settings.edge.decision_timeout_s - 1
+    edge._check_scheduler()  # (its token's going unheard) silent for decision_timeout_s
+    decide("cloud", 5)
+    assert edge.placement == "cloud" and edge.decision_seq == 5
