@@ -94,8 +94,12 @@ def _block_table(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] 
 class _FragmentLookup:
     """A fragment's voxels packed for trilinear interpolation at arbitrary points.
 
-    Each voxel row holds ``[observed, tsdf·observed, weight, colour·observed]`` (float32), with a
-    zero row appended for voxels the fragment does not have. Every quantity the interpolation
+    Each voxel row holds ``[observed, tsdf·observed, weight, colour·coloured, coloured]``
+    (float32), with a zero row appended for voxels the fragment does not have. ``coloured``:
+    observed with a colour; the edge zeroes colour away from the surface (``color_band``), and
+    averaging those zeros in as black darkened the mesh (a red of 200 came out at 161-165 on
+    fragments not aligned with the world grid), so colour is renormalised over coloured
+    neighbours only (black where none is). Every quantity the interpolation
     needs is then a trilinear sum of rows: one gather per corner instead of five, and a missing
     neighbour needs no special case. Blocks are found through a dense table over the blocks'
     bounding box (binary search over sorted codes when the box is too large).
@@ -106,11 +110,14 @@ class _FragmentLookup:
         self.R = R
         n = len(blocks)
         obs = (blocks.weight > 0).reshape(-1).astype(np.float32)
-        packed = np.empty((n * R**3 + 1, 6), dtype=np.float32)
+        packed = np.empty((n * R**3 + 1, 7), dtype=np.float32)
+        color = blocks.color.reshape(-1, 3)
+        coloured = obs * (color.max(axis=1) > 0)
         packed[:-1, 0] = obs
         packed[:-1, 1] = blocks.tsdf.reshape(-1) * obs
         packed[:-1, 2] = blocks.weight.reshape(-1)
-        packed[:-1, 3:] = blocks.color.reshape(-1, 3) * obs[:, None]
+        packed[:-1, 3:6] = color * coloured[:, None]
+        packed[:-1, 6] = coloured
         packed[-1] = 0.0
         self.packed = packed
         self.missing = n * R**3
@@ -158,7 +165,7 @@ class _FragmentLookup:
                 b = c // R
                 blk[axis][off] = b
                 loc[axis][off] = c - b * R
-        acc = np.zeros((q.shape[0], 6), dtype=np.float32)
+        acc = np.zeros((q.shape[0], 7), dtype=np.float32)
         rows = np.empty_like(acc)
         axis_w = [(1.0 - frac[:, a], frac[:, a]) for a in range(3)]
         for ox, oy, oz in _CORNERS:
@@ -175,7 +182,8 @@ class _FragmentLookup:
         keep = (mass >= min_observed_fraction - 1e-6) & (w >= _MIN_WEIGHT)
         safe = np.where(mass > 0, mass, 1.0)
         t = np.clip(acc[:, 1] / safe, -1.0, 1.0)
-        c = acc[:, 3:] / safe[:, None]
+        cmass = acc[:, 6:7].astype(np.float64)
+        c = acc[:, 3:6] / np.where(cmass > 0, cmass, 1.0)
         return t, w, c, keep
 
 

@@ -71,7 +71,8 @@ def _interpolate_world_voxels(
     ``color`` (n,R,R,R,3), indexed [block, z, y, x]; ``table`` is the dense block table over
     the blocks' bounding box (``lo``, ``shape``), -1 where there is no block. Same rules as
     ``global_model._FragmentLookup.interpolate``: a neighbour is observed where its weight is
-    positive; tsdf and colour are renormalised over the observed neighbours, the weight counts
+    positive; tsdf is renormalised over the observed neighbours and colour over the observed ones
+    with a colour (the edge zeroes colour away from the surface), the weight counts
     unobserved ones as 0, and a voxel is kept when the observed mass is at least
     ``min_observed_fraction`` and the weight at least ``min_weight``. Accumulates in float32
     like the NumPy path.
@@ -123,6 +124,7 @@ def _interpolate_world_voxels(
         a3 = np.float32(0.0)
         a4 = np.float32(0.0)
         a5 = np.float32(0.0)
+        a6 = np.float32(0.0)
         for corner in range(8):
             ox = corner & 1
             oy = (corner >> 1) & 1
@@ -156,9 +158,14 @@ def _interpolate_world_voxels(
             if wv > 0:
                 a0 += a
                 a1 += tsdf[bi, lz, ly, lx] * a
-                a3 += color[bi, lz, ly, lx, 0] * a
-                a4 += color[bi, lz, ly, lx, 1] * a
-                a5 += color[bi, lz, ly, lx, 2] * a
+                cr = color[bi, lz, ly, lx, 0]
+                cg = color[bi, lz, ly, lx, 1]
+                cb = color[bi, lz, ly, lx, 2]
+                if cr > 0 or cg > 0 or cb > 0:
+                    a3 += cr * a
+                    a4 += cg * a
+                    a5 += cb * a
+                    a6 += a
         mass = np.float64(a0)
         w = np.float64(a2)
         if not (mass >= min_observed_fraction - 1e-6 and w >= min_weight):
@@ -170,9 +177,10 @@ def _interpolate_world_voxels(
         vox_out[j, 2] = world_vox[i, 2]
         t_out[j] = min(1.0, max(-1.0, t))
         w_out[j] = w
-        c_out[j, 0] = np.float64(a3) / safe
-        c_out[j, 1] = np.float64(a4) / safe
-        c_out[j, 2] = np.float64(a5) / safe
+        csafe = np.float64(a6) if a6 > 0 else 1.0
+        c_out[j, 0] = np.float64(a3) / csafe
+        c_out[j, 1] = np.float64(a4) / csafe
+        c_out[j, 2] = np.float64(a5) / csafe
         j += 1
     return vox_out[:j], t_out[:j], w_out[:j], c_out[:j]
 

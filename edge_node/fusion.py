@@ -42,7 +42,7 @@ class BlockBudgetExceededError(FusionError):
 class FusionParams(BaseModel):
     """TSDF grid parameters shared by the edge's fragments and the cloud's global model."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     voxel_size_m: float = Field(0.02, gt=0.0, le=1.0, description="TSDF voxel size in metres")
     block_resolution: int = Field(16, description="voxels along each side of a voxel block (8 or 16)")
@@ -239,6 +239,11 @@ class FragmentVolume:
         depth_img = o3d.t.geometry.Image(o3d.core.Tensor(depth, device=CPU))
         mult = p.trunc_voxel_multiplier
         hm = self._vbg.hashmap()
+        if not np.any((depth > 0) & (depth <= p.depth_max_m)):
+            # Nothing to fuse (a lens cap, open sky, depth in other units): Open3D raises "No
+            # block is touched" for such a frame, which ended the edge on its first frame.
+            self._frames += 1
+            return 0
         bc = self._vbg.compute_unique_block_coordinates(depth_img, Kt, Et, 1.0, p.depth_max_m, mult)
         n = int(bc.shape[0])
         if n == 0:

@@ -523,3 +523,38 @@ def test_compiled_fusion_kernels_give_numpys_grid(sphere_frag: tuple[FragmentVol
     oc = np.argsort(encode_keys(c.keys))
     assert n_sorted == n_np
     assert np.abs(c.weight[oc] - a.weight[oa]).max() < 1e-4
+
+
+@pytest.mark.parametrize("use_kernels", [False, True])
+def test_colour_zeroed_away_from_the_surface_does_not_darken_the_mesh(use_kernels: bool) -> None:
+    """The edge zeroes colour where |tsdf| >= color_band (to compress it away). The cloud's
+    resampling averaged those zeros in as black: a sphere of red 200 fused at a pose off the
+    world grid came out at a mean red of 161-165, over half its vertices below 180. Colour is
+    now renormalised over the neighbours that carry one (geometry unchanged)."""
+    from cloud_node import kernels
+    from edge_node.blocks import dequantise, quantise
+
+    if use_kernels and not kernels.usable():
+        pytest.skip("numba is not usable here: the NumPy path only")
+    center = np.array([0.0, 0.0, 1.0])
+    vol, T0 = sphere_fragment(center, sphere_views(center, [0.0, -20.0, 20.0]))
+    q = quantise(vol.extract_blocks())
+    q.color_q[np.abs(q.tsdf_q.astype(np.int16)) >= round(0.375 * 127)] = 0  # as EdgePipeline packs it
+    banded = dequantise(q, PARAMS.voxel_size_m, PARAMS.block_resolution, PARAMS.sdf_trunc_m)
+    T = T0.copy()
+    T[:3, :3] = rot_axis_angle(np.array([1.0, 1.0, 0.3]), np.deg2rad(30.0)) @ T0[:3, :3]
+    T[:3, 3] += [0.013, -0.007, 0.004]
+    g = GlobalTSDF(PARAMS.voxel_size_m, PARAMS.block_resolution, PARAMS.sdf_trunc_m, block_count=20000)
+    g.use_kernels = use_kernels
+    g.fuse(banded, T)
+    red = g.extract_mesh_arrays(1.0).colors[:, 0] * 255
+    assert len(red) > 500 and red.mean() > 195 and np.mean(red < 180) < 0.02, (red.mean(), np.mean(red < 180))
+
+
+def test_a_frame_with_no_depth_in_range_fuses_nothing_and_does_not_raise() -> None:
+    """Open3D raises "No block is touched" for a depth image with nothing within depth_max_m (a
+    covered lens, depth in other units): that ended an edge on its first frame."""
+    vol = FragmentVolume(PARAMS)
+    for depth in (np.zeros((120, 160), np.float32), np.full((120, 160), 50.0, np.float32)):
+        assert vol.integrate(depth, None, K, np.eye(4)) == 0
+    assert vol.frame_count == 2
