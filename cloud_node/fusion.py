@@ -53,7 +53,7 @@ log = logging.getLogger(__name__)
 class CloudParams(BaseModel):
     """Algorithm settings of the cloud (the ``cloud`` config section, minus its I/O)."""
 
-    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # a misspelt option is an error
 
     anchor_edge: str | None = Field(None, description="edge whose frame is the world; default: first seen")
     block_count: int = Field(

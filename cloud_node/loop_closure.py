@@ -49,7 +49,7 @@ class LoopClosureError(ValueError):
 class LoopParams(BaseModel):
     """Settings of loop-closure verification (``cloud.loop_closure``)."""
 
-    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # a misspelt option is an error
 
     ratio: float = Field(0.8, gt=0, le=1, description="Lowe's ratio test on Hamming distances")
     mutual: bool = Field(True, description="keep only mutual best matches")

@@ -34,7 +34,7 @@ class PlaceRecognitionError(ValueError):
 class PlaceParams(BaseModel):
     """Settings of the place index (``cloud.place_recognition``)."""
 
-    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # a misspelt option is an error
 
     n_words: int = Field(500, ge=2, le=65536, description="vocabulary size")
     train_min_descriptors: int = Field(4000, ge=2, description="train once this many have arrived")

@@ -54,7 +54,7 @@ class PoseGraphError(ValueError):
 class PoseGraphParams(BaseModel):
     """Settings of the pose-graph optimiser (``cloud.posegraph``)."""
 
-    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # a misspelt option is an error
 
     backend: Literal["gnc", "open3d"] = Field(
         "gnc",

@@ -30,7 +30,7 @@ _METHODS = {
 class TrackingParams(BaseModel):
     """Odometry settings (the ``edge.tracking`` config section)."""
 
-    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # a misspelt option is an error
 
     method: Literal["hybrid", "point_to_plane", "intensity"] = Field(
         "hybrid", description="Open3D RGB-D odometry method: hybrid, point_to_plane or intensity"

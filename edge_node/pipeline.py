@@ -44,7 +44,7 @@ from proto import Fragment
 class EdgeParams(BaseModel):
     """Algorithm settings of an edge (the ``edge`` config section, minus its I/O)."""
 
-    model_config = ConfigDict(extra="forbid")  # a misspelt option is an error, not ignored
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # a misspelt option is an error
 
     # Frames per fragment. Longer fragments repeat fewer blocks (consecutive fragments overlap):
     # on 7-Scenes, 150 frames, 2.63 MB at 20, 1.91 MB at 30, 1.68 MB at 40; 20 is kept because
@@ -233,6 +233,7 @@ class EdgeStats:
     frames_integrated: int = 0
     frames_skipped: int = 0  # tracked fine, but not fused: nothing new in view
     frames_lost: int = 0
+    frames_no_depth: int = 0  # integrated, but no depth within (0, depth_max_m]: nothing fused
     frames_recovered: int = 0
     keyframes: int = 0
     fragments: int = 0
@@ -264,6 +265,7 @@ class EdgeStats:
             "frames_integrated": self.frames_integrated,
             "frames_skipped": self.frames_skipped,
             "frames_lost": self.frames_lost,
+            "frames_no_depth": self.frames_no_depth,
             "frames_recovered": self.frames_recovered,
             "keyframes": self.keyframes,
             "fragments": self.fragments,
@@ -442,6 +444,8 @@ class EdgePipeline:
             if res.recovered or select_for_integration(
                 self.params, T_frag_cam, frag.T_frag_ref, frag.skipped, overlap
             ):
+                if not np.any((depth > 0) & (depth <= self.params.fusion.depth_max_m)):
+                    self.stats.frames_no_depth += 1
                 try:
                     self.volume.integrate(depth, color, self._K_int, T_frag_cam)
                 except BlockBudgetExceededError:

@@ -88,6 +88,11 @@ def _print_summary(report: dict[str, Any]) -> None:
     t.add_row("seconds", f"{report['seconds']:.1f}")
     for eid, e in report["per_edge"].items():
         t.add_row(f"{eid} fps / p95 ms", f"{e['fps']:.1f} / {e['frame_ms_p95']:.1f}")
+        # Frames a run did not fuse: dropped (late, or missed by a live source) or lost by tracking.
+        dropped = int(e.get("frames_dropped") or 0) + int(e.get("frames_dropped_source") or 0)
+        lost = int(e.get("frames_lost") or 0)
+        if dropped or lost:
+            t.add_row(f"{eid} frames dropped / lost", f"{dropped} / {lost}")
     c = report["cloud"]
     t.add_row("fragments received / fused", f"{c['fragments_received']} / {c['fragments_fused']}")
     joined = [e for e, v in c["edges"].items() if v["joined"]]
@@ -261,6 +266,12 @@ def serve(
         zenoh_config(zs, ident, settings.site)
     except ZenohConfigError as e:
         _fail(str(e))
+    if role in (Role.edge, Role.cloud):
+        import open3d as o3d
+
+        # Open3D's warnings (its memory statistics at exit among them) are not the node's: its
+        # log keeps the node id on every line. Its errors still raise.
+        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     if role is Role.router:
         from services.router import RouterNode
 

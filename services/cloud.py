@@ -444,7 +444,12 @@ class CloudNode(Node):
         try:
             edge_id = edge_id_from_key(str(query.key_expr))
         except ProtoError as e:
-            self.log.warning("refused stream query on %s: %s", query.key_expr, e)
+            # (A wildcard query such as the README's edgerecon/**/status/** also reaches this
+            # queryable: not an edge asking, nothing to answer, nothing to warn about.)
+            wild = any(c in str(query.key_expr) for c in "*$")
+            (self.log.debug if wild else self.log.warning)(
+                "refused stream query on %s: %s", query.key_expr, e
+            )
             return
         try:
             self.frames_inbox.put(query, timeout=1.0)

@@ -14,18 +14,42 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic_settings import BaseSettings, SettingsConfigDict, SettingsError
 
 from cloud_node.fusion import CloudParams
 from edge_node.pipeline import EdgeParams, check_fragment_room
 from proto.codec import Limits
 
+#: The longest a time setting (``*_s``) may be: about 116 days. Longer ones (1e300 s) overflowed
+#: the services' waits (threading's timeouts) and killed their threads while a run went on.
+MAX_SECONDS = 1e7
+
+
+def _seconds_at_most(value: Any, name: str) -> Any:
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and value > MAX_SECONDS:
+        raise ValueError(f"must be at most {MAX_SECONDS:.0e} s (about 116 days), got {value:g}")
+    return value
+
 
 class _Section(BaseModel):
-    """A section of the configuration: a misspelt option in it is an error, not ignored."""
+    """A section of the configuration: a misspelt option in it is an error, not ignored; an
+    infinite, NaN or absurdly long value too."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _seconds_bounded(cls, value: Any, info: ValidationInfo) -> Any:
+        return _seconds_at_most(value, info.field_name) if str(info.field_name).endswith("_s") else value
 
 
 class ZenohSection(_Section):
@@ -283,10 +307,10 @@ class SchedulerSection(_Section):
         description="the scheduler's node id (its keys, TLS certificate and logs)",
     )
     alpha: float = Field(
-        1.0, ge=0, description="weight α (per second) of latency in the placement cost α·L + β·E"
+        1.0, ge=0, le=1e6, description="weight α (per second) of latency in the placement cost α·L + β·E"
     )
     beta: float = Field(
-        1.0, ge=0, description="weight β (per joule) of energy in the placement cost α·L + β·E"
+        1.0, ge=0, le=1e6, description="weight β (per joule) of energy in the placement cost α·L + β·E"
     )
     hysteresis: float = Field(
         0.15,
@@ -397,7 +421,9 @@ class RunSection(_Section):
 
 
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="EDGERECON_", env_nested_delimiter="__", extra="forbid")
+    model_config = SettingsConfigDict(
+        env_prefix="EDGERECON_", env_nested_delimiter="__", extra="forbid", allow_inf_nan=False
+    )
 
     site: str = Field(
         "local",
@@ -420,6 +446,11 @@ class Settings(BaseSettings):
     scheduler: SchedulerSection = Field(default_factory=SchedulerSection)
     run: RunSection = Field(default_factory=RunSection)
     sealing: SealingSection = Field(default_factory=SealingSection)
+
+    @field_validator("telemetry_interval_s", mode="after")
+    @classmethod
+    def _interval_bounded(cls, value: float) -> float:
+        return _seconds_at_most(value, "telemetry_interval_s")
 
     @model_validator(mode="after")
     def _fragments_fit(self) -> Settings:
@@ -471,7 +502,16 @@ def load_settings(config_file: Path | None = None, overrides: dict[str, Any] | N
                 f'(e.g. {{"edge": {{...}}}}), got {type(data).__name__}'
             )
     check_environment()
-    env = Settings().model_dump(exclude_unset=True)  # what the environment set
+    try:
+        env = Settings().model_dump(exclude_unset=True)  # what the environment set
+    except SettingsError as e:  # a list or dict setting's value is not JSON: name the variable
+        field = str(e).split('"')[1] if str(e).count('"') >= 2 else ""
+        named = sorted(v for v in os.environ if v.upper().startswith(f"EDGERECON_{field.upper()}"))
+        raise ValueError(
+            f"environment variable {' or '.join(named) or 'EDGERECON_*'}: not valid JSON "
+            "(a list or dict setting takes JSON: '[\"tcp/10.0.0.1:7447\"]', "
+            '\'{"edge1": {"cpu_share": 0.5}}\')'
+        ) from None
     merged = _deep_update(_deep_update(data, env), overrides or {})
     return Settings(**merged)
 

@@ -379,6 +379,7 @@ class EdgeNode(Node):
         # The peer this edge last named to the cloud as its relay (RelayGrant; see _sync_grant).
         self._granted: str | None = None
         self._grant_lock = threading.Lock()
+        self._warned_no_depth = False
         self.frames_replayed = 0
         self.offload_fallbacks = 0
         self.last_offload_fallback = ""  # why the last offload session was taken back here
@@ -1207,6 +1208,15 @@ class EdgeNode(Node):
         for frag in frags:
             self._send(frag)
         self.frame_latency_ms.append((time.perf_counter() - t0) * 1e3)
+        if self.pipeline.stats.frames_no_depth and not self._warned_no_depth:
+            self._warned_no_depth = True
+            fz = self.settings.edge.params.fusion
+            self.log.warning(
+                "frame %d has no depth within 0-%.3g m: nothing of it is fused (a covered lens, "
+                "nothing in range, or depth in other units: check the dataset's depth_scale)",
+                frame.index,
+                fz.depth_max_m,
+            )
 
     def _measure_offload_size(self, frame: Any) -> None:
         """What offloading this frame would cost on the wire: its packet, encoded as sent."""
@@ -1450,7 +1460,8 @@ class EdgeNode(Node):
         else:
             self.state = "done"
             self.log.info(
-                "done: %d frames (%d dropped), %d fragments, %d bytes sent",
+                "done: %d frames (%d dropped), %d fragments, %d bytes sent; still serving peers "
+                "until stopped (SIGTERM or Ctrl-C)",
                 self.frames_done,
                 self.frames_dropped,
                 self.pipeline.stats.fragments,
@@ -1497,6 +1508,7 @@ class EdgeNode(Node):
             "cache_hit_ratio": st.cache_hits / st.cache_accesses if st.cache_accesses else None,
             "cache_bytes_saved_raw": st.cache_bytes_saved_raw,
             "frames_lost": st.frames_lost,
+            "frames_no_depth": st.frames_no_depth,
             "frames_recovered": st.frames_recovered,
             "keyframes": st.keyframes,
             "fragments": st.fragments + self.fragments_remote,

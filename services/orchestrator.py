@@ -12,6 +12,7 @@ import itertools
 import json
 import logging
 import os
+import re
 import shutil
 import signal
 import socket
@@ -110,6 +111,17 @@ def edge_settings(base: Settings, edge_id: str, dataset: str, start: int, stop: 
     return es
 
 
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _last_words(lines: list[str]) -> str:
+    """What a dead node's log says of why: its last error lines, else its last lines (Open3D's
+    own log lines, such as its memory statistics at exit, left out)."""
+    own = [ln for ln in lines if ln.strip() and not _ANSI.sub("", ln).lstrip().startswith("[Open3D")]
+    errors = [ln for ln in own if " ERROR " in ln or "Error:" in ln or "Error]" in ln]
+    return " | ".join(errors[-2:] if errors else own[-5:])
+
+
 @dataclass
 class _Proc:
     node_id: str
@@ -177,7 +189,8 @@ class LocalCluster:
                 bad = [ln.split("SourceError: ", 1)[1] for ln in lines if "SourceError: " in ln]
                 if bad:
                     raise SourceError(bad[-1].strip())
-                raise RunError(f"{p.node_id} exited with status {rc}: " + " | ".join(lines[-5:]))
+                why = _last_words(lines)
+                raise RunError(f"{p.node_id} exited with status {rc}: {why} (log: {p.log_path})")
 
     def stop_all(self, timeout_s: float = 15.0) -> dict[str, int | None]:
         """SIGTERM to every process, edges first and the router last (so that everyone can close
@@ -209,6 +222,19 @@ class LocalCluster:
             if in_main:  # (None: a handler not set from Python; the default then)
                 signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
         return codes
+
+
+def _check_port_free(port: int) -> None:
+    """A fixed run.port must be free: held by another program, the router could not listen,
+    yet the port answered, and the run died in a Zenoh traceback."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # (a port in TIME_WAIT is free)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as e:
+            raise RunConfigError(
+                f"run.port {port} is in use on 127.0.0.1 ({e.strerror}): pick another, or 0 for a free one"
+            ) from None
 
 
 def _wait_port(port: int, timeout_s: float) -> None:
@@ -316,6 +342,11 @@ def check_run_settings(
     names what cannot work: the parts (``run.edge_frames``), an ``run.edge_overrides`` entry
     for an edge not in the run or that leaves an edge unusable, the zenoh settings
     (``zenoh.cfg``, ``zenoh.config_file``) as the run's nodes would open with them."""
+    if settings.edge.start != 0 or settings.edge.stop is not None:
+        raise RunConfigError(
+            "edge.start / edge.stop are set by a run for each edge (its part of the sequence): give "
+            "run.edge_frames (each edge's frame count), or a dataset of the frames wanted"
+        )
     parts = edge_parts(n_frames, n_edges, settings.run.edge_frames)
     edge_ids = [f"edge{i}" for i in range(n_edges)]
     unknown = sorted(set(settings.run.edge_overrides) - set(edge_ids))
@@ -358,6 +389,8 @@ def run_local(
     parts = check_run_settings(settings, n_frames, n_edges, str(dataset))
     edge_ids = [f"edge{i}" for i in range(n_edges)]
     port = settings.run.port or free_port()
+    if settings.run.port:
+        _check_port_free(port)
     endpoint = f"{'tls' if settings.run.tls else 'tcp'}/127.0.0.1:{port}"
     work = out_dir / "run"
     store = out_dir / "cloud-store"
@@ -410,7 +443,13 @@ def run_local(
             router_cfg.zenoh.access_control_edges = edge_ids
         cluster.start("router", "router", router_cfg)
         _wait_port(port, settings.run.startup_timeout_s)
-        session = zenoh.open(zenoh_config(base.zenoh, "operator", base.site))
+        try:
+            session = zenoh.open(zenoh_config(base.zenoh, "operator", base.site))
+        except zenoh.ZError as e:  # the router died after all: say why, from its log
+            time.sleep(0.5)
+            cluster.check_alive()
+            why = f"cannot reach the run's router on port {port}: {e}"
+            raise RunError(f"{why} (see run/logs/router.log)") from None
         stack.callback(session.close)
         cluster.start("scheduler", base.scheduler.id, base)
         cluster.start("cloud", base.cloud.id, base)
@@ -548,6 +587,7 @@ def build_report(
                 "cache_accesses",
                 "cache_hit_ratio",
                 "frames_lost",
+                "frames_no_depth",
                 "frames_recovered",
                 "keyframes",
                 "fragments",

@@ -230,9 +230,19 @@ CASES: dict[str, Case] = {
         r"is a folder, not a config file",
         args=lambda d: [*_run(d), "--config", str(d / "c.json")],
     ),
+    "infinite_setting": _configured(
+        '{"edge": {"ack_timeout_s": Infinity}}',
+        r"invalid configuration: edge\.ack_timeout_s: .*finite number",
+    ),
+    # 1e300 s passed and overflowed the services' waits, killing their threads mid-run.
+    "absurdly_long_time": _configured(
+        '{"scheduler": {"decide_interval_s": 1e300}}',
+        r"invalid configuration: scheduler\.decide_interval_s: .*at most 1e\+07 s",
+    ),
+    "edge_stop_under_run": _configured('{"edge": {"stop": 3}}', r"edge\.start / edge\.stop are set by a run"),
     "link_schedule_nan": _configured(
         '{"edge": {"link_rate_schedule": [[NaN, NaN]]}}',
-        r"invalid configuration: edge\.link_rate_schedule: .*needs t_s >= 0 and bps > 0",
+        r"invalid configuration: edge\.link_rate_schedule\.0\.0: .*finite number",
     ),
     "bad_edge_frames": _configured(
         '{"run": {"edge_frames": [5, 0, 1]}}', r"run\.edge_frames must give 2 counts >= 0, got \[5, 0, 1\]"
@@ -608,3 +618,40 @@ def test_json_paths_are_checked_before_the_work_and_missing_folders_are_fine(tmp
     for bad in (tmp_path, tmp_path / "f" / "x.json"):
         with pytest.raises(typer.Exit):
             _writable_file(bad)
+
+
+def test_a_run_port_held_by_another_program_is_one_line(cases_root: Path, tmp_path: Path) -> None:
+    """run.port taken by a program that is not a Zenoh router: the router could not listen, the
+    port answered anyway, and the run died in a Zenoh traceback (exit 1). Now refused before
+    anything starts."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        case = _configured(json.dumps({"run": {"port": port}}), rf"run\.port {port} is in use .*pick another")
+        folder = tmp_path / "held"
+        shutil.copytree(cases_root / "good", folder)
+        _check(case, _in_process(case, folder))
+
+
+def test_a_first_frame_with_no_depth_in_range_is_fused_as_nothing(cases_root: Path, tmp_path: Path) -> None:
+    """Frame 0's depth all zero (a covered lens; depth in other units looks the same): Open3D's
+    "No block is touched" ended the edge on it (exit 1, the error line Open3D's memory dump).
+    Now the frame fuses nothing, the edge says why once in its log, and the run goes on."""
+    folder = tmp_path / "no-depth"
+    shutil.copytree(cases_root / "good", folder)
+    first = sorted((folder / "depth").iterdir())[0]
+    shape = cv2.imread(str(first), cv2.IMREAD_UNCHANGED).shape
+    cv2.imwrite(str(first), np.zeros(shape, np.uint16))
+    out = tmp_path / "out"
+    args = ["run", "--dataset", str(folder), "--out", str(out), "--edges", "1", "--quiet"]
+    proc = subprocess.run(
+        [*CLI, *args], capture_output=True, text=True, timeout=180, cwd=REPO, env=_clean_env()
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    report = json.loads((out / "report.json").read_text())
+    assert report["per_edge"]["edge0"]["frames_no_depth"] >= 1
+    log = (out / "run" / "logs" / "edge0.log").read_text()
+    assert "has no depth within 0-4 m" in log and "depth_scale" in log

@@ -120,3 +120,32 @@ def test_settings_whose_fragments_could_not_be_sent_are_refused_at_the_start() -
     # The fragment's decoded arrays must fit too: the budget is under both limits.
     huge = load_settings(overrides={"max_payload_bytes": 1 << 31})
     assert huge.fragment_bytes_limit() == huge.limits().max_decoded_bytes < 1 << 31
+
+
+def test_a_list_or_dict_setting_in_the_environment_that_is_not_json_names_the_variable(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """pydantic-settings said only 'error parsing value for field "run" from source
+    "EnvSettingsSource"'."""
+    monkeypatch.setenv("EDGERECON_RUN__EDGE_OVERRIDES", "notjson")
+    with pytest.raises(ValueError, match="EDGERECON_RUN__EDGE_OVERRIDES: not valid JSON"):
+        load_settings()
+
+
+@pytest.mark.parametrize(
+    ("doc", "where", "why"),
+    [
+        ({"edge": {"ack_timeout_s": float("inf")}}, "ack_timeout_s", "finite number"),
+        ({"edge": {"params": {"fusion": {"depth_max_m": float("inf")}}}}, "depth_max_m", "finite number"),
+        ({"scheduler": {"decide_interval_s": 1e300}}, "decide_interval_s", "at most 1e\\+07 s"),
+        ({"telemetry_interval_s": 1e9}, "telemetry_interval_s", "at most 1e\\+07 s"),
+        ({"scheduler": {"alpha": 1e308}}, "alpha", "less than or equal to 1000000"),
+    ],
+)
+def test_infinite_or_absurd_values_are_refused(doc: dict, where: str, why: str) -> None:
+    """They passed: an infinite or 1e300 s interval overflowed the services' waits and killed
+    their threads while the run went on (exit 0); config.json held Infinity, which is not JSON."""
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match=f"(?s){where}.*{why}"):
+        Settings.model_validate(doc)

@@ -65,6 +65,11 @@ def test_the_decoder_prints_a_message_as_one_json_line_with_arrays_summarised() 
     # Not an edgerecon message: UTF-8 text as it is (the admin space's JSON), else a note.
     assert decode_to_json("@/x/router", b'{"zid": "x"}') == '{"zid": "x"}'
     assert json.loads(decode_to_json("k", b"\x83\xff"))["bytes"] == 2
+    # Valid UTF-8 that is not printable: an edge's 32 KB link probe of zeros (it printed a line of
+    # 32768 NULs) and terminal control sequences are a note too; tabs and line ends pass.
+    assert json.loads(decode_to_json("edgerecon/v1/local/edge/e0/peer-probe", bytes(32768)))["bytes"] == 32768
+    assert json.loads(decode_to_json("k", b"\x01hello\x1b[2J"))["bytes"] == 10
+    assert decode_to_json("k", b"a\tb\r\n") == "a\tb\r\n"
 
 
 @pytest.fixture(scope="module")
@@ -130,10 +135,12 @@ def test_statuses_liveliness_and_admin_space_as_the_readme_shows(router_and_sche
     port = router_and_scheduler
     res = _until(
         port,
-        ["get", "-s", "edgerecon/**/status/**", "--decoder", "edgerecon"],
+        ["get", "-s", "edgerecon/**/status/**", "--decoder", "edgerecon", "--line", "{key} {value}"],
         lambda r: r.stdout.count("\n") >= 2,
     )
-    statuses = {m["body"]["node_id"]: m for m in map(json.loads, res.stdout.splitlines())}
+    lines = [ln.split(" ", 1) for ln in res.stdout.splitlines()]
+    statuses = {m["body"]["node_id"]: m for m in (json.loads(v) for _k, v in lines)}
+    assert {k for k, _v in lines} == {f"edgerecon/v1/local/status/{n}" for n in statuses}
     assert set(statuses) == {"router", "scheduler"}, res.stdout + res.stderr
     assert all(m["schema"] == "edgerecon.NodeStatus" for m in statuses.values())
     assert statuses["scheduler"]["body"]["state"] == "running"
@@ -181,6 +188,8 @@ def test_subscribe_shows_telemetry_decoded(router_and_scheduler: int) -> None:
                 "edgerecon/**/telemetry/**",
                 "--decoder",
                 "edgerecon",
+                "--line",
+                "{key} {value}",
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -193,7 +202,9 @@ def test_subscribe_shows_telemetry_decoded(router_and_scheduler: int) -> None:
         stop.set()
         t.join()
         session.close()
-    got = [json.loads(line) for line in out.splitlines() if line.strip()]
+    lines = [line.split(" ", 1) for line in out.splitlines() if line.strip()]
+    assert {k for k, _v in lines} == {"edgerecon/v1/local/telemetry/edge9"}, out + err
+    got = [json.loads(v) for _k, v in lines]
     assert len(got) >= 5, out + err
     assert {m["body"]["node_id"] for m in got} == {"edge9"}
     depths = [m["body"]["queue_depth"] for m in got]
