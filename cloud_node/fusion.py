@@ -14,6 +14,7 @@ chain as ``T_world_cam = T_world_edge · T_edge_frag · T_frag_cam``.
 
 from __future__ import annotations
 
+import collections
 import logging
 import time
 from collections import deque
@@ -224,7 +225,10 @@ class CloudFusion:
         self.fragments_received = 0
         self.fragments_fused_world = 0
         self.joins: list[JoinEvent] = []
-        self.fuse_ms: list[float] = []
+        # The latest fragments' fusion times (a cloud runs for days), and the count and sum of all.
+        self.fuse_ms: collections.deque[float] = collections.deque(maxlen=1000)
+        self._fuse_ms_n = 0
+        self._fuse_ms_sum = 0.0
         self.graph = PoseGraph()
         self.place = PlaceIndex(self.params.place)
         self._pcd: dict[tuple[str, int], o3d.geometry.PointCloud] = {}
@@ -440,7 +444,10 @@ class CloudFusion:
         if not em.joined and self.params.loop_closure and self.params.join_by_loop:
             self._index(rec)
             self._join_by_loop(rec)
-        self.fuse_ms.append((time.perf_counter() - t0) * 1e3)
+        ms = (time.perf_counter() - t0) * 1e3
+        self.fuse_ms.append(ms)
+        self._fuse_ms_n += 1
+        self._fuse_ms_sum += ms
         if self._held and not self._resolving:  # fragments that waited for this one
             self.resolve_held()
         return True
@@ -1142,7 +1149,7 @@ class CloudFusion:
             "fragments_fused": self.fragments_fused_world,
             "anchor_edge": self.anchor,
             "world_blocks": self.world.block_count() if self.world else 0,
-            "fuse_ms_mean": float(np.mean(self.fuse_ms)) if self.fuse_ms else 0.0,
+            "fuse_ms_mean": self._fuse_ms_sum / self._fuse_ms_n if self._fuse_ms_n else 0.0,
             # Edge-cache references: fragments that waited for one they reference, those still
             # waiting, and those fused with their own blocks only (the referenced one never came).
             "fragments_held": self.fragments_held,

@@ -467,15 +467,18 @@ class Ack(Message):
 
 
 class RelayGrant(Message):
-    """An edge's word on which peer may relay its stream to the cloud (``peer:<relay>``: the
-    fragments the peer fuses from its frames; ``cloud-via:<relay>``: its frames), from fragment
-    ``seq_start`` of offload session ``session``; ``relay`` None: no peer may.
+    """An edge's word on which peer may relay its stream to the cloud: ``kind`` "fragments"
+    (``peer:<relay>``: the fragments the peer fuses from its frames, seqs ``seq_start`` up to
+    ``seq_end``, exclusive, None: open) or "frames" (``cloud-via:<relay>``: its frames) of
+    offload session ``session``; ``relay`` None: no peer may.
 
     Put by the edge on its own ``edge/<edge>/relay-grant``, which (access control on) no other
     node may put: a relayed fragment or frame is taken in by the cloud only from the peer its
-    origin named. The edge puts it before its session's first frame, again every telemetry
-    interval while the session lasts (a restarted cloud holds no grant), and with ``relay``
-    None when the session ends or it falls back (a late relay of the old session is refused).
+    origin named. The edge puts it before its session's first frame and again every telemetry
+    interval while the session lasts (a restarted cloud holds no grant). When a peer session
+    ends, or falls back, the grant is cut to the seqs the peer made and kept (refreshed) until
+    the cloud has stored them all (the peer re-sends them; nobody else has them); then, and when
+    a cloud-via session ends, ``relay`` None (a late relay of the old session is refused).
     """
 
     schema_name: ClassVar[str] = "edgerecon.RelayGrant"
@@ -485,6 +488,8 @@ class RelayGrant(Message):
     relay: Identifier | None
     session: NonNegInt
     seq_start: NonNegInt
+    seq_end: NonNegInt | None = None
+    kind: Literal["fragments", "frames"] = "fragments"
 
 
 class MeshUpdate(Message):

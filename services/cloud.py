@@ -60,7 +60,7 @@ from scheduler.profiles import load_profile
 from services.config import Settings
 from services.offload_worker import OffloadWorkers
 from services.priority import SessionBoost
-from services.relay_gate import Held, RelayGate
+from services.relay_gate import RELAY_GRANT_WAIT_S, Held, RelayGate
 from services.runtime import BLOCK, Node, cpu_load
 from services.samples import Samples
 
@@ -159,7 +159,8 @@ class CloudNode(Node):
         self.frames_rejected = 0
         self.frames_via_peer = 0  # offloaded frames a peer forwarded (cloud-via:<peer>)
         # Relayed samples are taken in only from the peer their origin names (services.relay_gate).
-        self.relay_gate = RelayGate()
+        # (Held for a grant at least three of the edges' grant refreshes, one a telemetry interval.)
+        self.relay_gate = RelayGate(wait_s=max(RELAY_GRANT_WAIT_S, 3.0 * settings.telemetry_interval_s))
         self._relay_lock = threading.Lock()
         self.grants_refused = 0  # relay grants that did not decode, or came on another edge's key
         self.refine_history: list[dict] = []
@@ -232,28 +233,40 @@ class CloudNode(Node):
             return
         with self._relay_lock:
             old = self.relay_gate.grants.get(grant.edge_id)
-            if old is None or (old.relay, old.session) != (grant.relay, grant.session):
+            if old is None or (old.relay, old.session, old.seq_end) != (
+                grant.relay,
+                grant.session,
+                grant.seq_end,
+            ):
+                end = "" if grant.seq_end is None else f" to {grant.seq_end - 1}"
                 self.log.info(
-                    "%s: relay %s (session %d, fragments from %d)",
+                    "%s: relay %s (%s, session %d, fragments from %d%s)",
                     grant.edge_id,
                     grant.relay or "by no peer",
+                    grant.kind,
                     grant.session,
                     grant.seq_start,
+                    end,
                 )
-            self._relay_hand_on(self.relay_gate.grant(grant))
+            later = self._relay_frames_on(self.relay_gate.grant(grant))
+        self._relay_fragments_on(later)
 
     def _relay_in(self, h: Held) -> None:
         with self._relay_lock:
             ready, refused = self.relay_gate.offer(h)
-            self._relay_hand_on(ready)
+            later = self._relay_frames_on(ready)
             if refused is not None:
                 self._relay_refused([refused])
+        self._relay_fragments_on(later)
 
     def _expire_relays(self) -> None:
         """Refuse the relayed samples whose grant did not come in time (a forger's, or a late
-        one of a session its origin has ended)."""
+        one of a session its origin has ended); hand on those a grant allows by now."""
         with self._relay_lock:
-            self._relay_refused(self.relay_gate.expire())
+            ready, refused = self.relay_gate.expire()
+            later = self._relay_frames_on(ready)
+            self._relay_refused(refused)
+        self._relay_fragments_on(later)
 
     def _relay_refused(self, refused: list[Held]) -> None:
         for h in refused:  # no ack: a forged relay must not make the true peer drop a good one
@@ -263,14 +276,19 @@ class CloudNode(Node):
             if h.seq is None:
                 self.frames_rejected += 1
 
-    def _relay_hand_on(self, ready: list[Held]) -> None:
-        """Take allowed relayed samples in (under ``_relay_lock``: a session's frames in order)."""
+    def _relay_frames_on(self, ready: list[Held]) -> list[Held]:
+        """Hand allowed forwarded frames on, under ``_relay_lock`` (a session's frames keep their
+        order); the fragments among ``ready`` are returned, to be stored after the lock (their
+        order does not matter, and a store write must not hold up the other relays)."""
         for h in ready:
-            data, t_recv = h.item
             if h.seq is None:
-                self._frames_in(h.key, data)
-            else:  # acked to the origin edge, whose stream it belongs to (the peer listens too)
-                self._ingest_data(data, h.key, h.origin, h.seq, t_recv)
+                self._frames_in(h.key, h.item[0])
+        return [h for h in ready if h.seq is not None]
+
+    def _relay_fragments_on(self, ready: list[Held]) -> None:
+        for h in ready:  # acked to the origin edge, whose stream it belongs to (the peer listens too)
+            data, t_recv = h.item
+            self._ingest_data(data, h.key, h.origin, h.seq, t_recv)
 
     def _unseal(self, key: str, data: bytes) -> bytes:
         """The plain payload of a sample on ``key``; raises ``SealingError`` for one that does not
@@ -657,7 +675,9 @@ class CloudNode(Node):
             cpu_load=min(64.0, cpu_load()),
             queue_depth=self.backlog() + self.frames_inbox.qsize(),
             frames_behind=0,
-            exec_ms={"fragment": float(np.mean(self.fusion.fuse_ms[-20:])) if self.fusion.fuse_ms else 0.0}
+            exec_ms={
+                "fragment": float(np.mean(list(self.fusion.fuse_ms)[-20:])) if self.fusion.fuse_ms else 0.0
+            }
             | (
                 {"frame": float(np.mean(self.workers.steady_packet_ms.last(30)))}
                 if self.workers.steady_packet_ms

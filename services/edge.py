@@ -376,8 +376,10 @@ class EdgeNode(Node):
         # cloud-via:<peer>: the relaying peer went away (the cloud did not); from then on the
         # session's messages go to the cloud directly, over our own uplink (``_relayed``).
         self._relay_lost = threading.Event()
-        # The peer this edge last named to the cloud as its relay (RelayGrant; see _sync_grant).
-        self._granted: str | None = None
+        # What this edge last granted a peer to relay (RelayGrant; see _relay_wanted), and the
+        # part of an ended peer session still granted until stored: (peer, kind, start, end).
+        self._granted: tuple[str, str, int, int | None] | None = None
+        self._closing_grant: tuple[str, str, int, int | None] | None = None
         self._grant_lock = threading.Lock()
         self._warned_no_depth = False
         self.frames_replayed = 0
@@ -564,6 +566,8 @@ class EdgeNode(Node):
         own seqs are asked about again, and an ack below them all is a repeated one."""
         floor = self._session_ref[2] if self._session_ref is not None else self.pipeline.next_seq
         floor = min(floor, min(self.outbox.seqs(), default=floor))
+        if self._closing_grant is not None:  # (its seqs are asked about until all stored)
+            floor = min(floor, self._closing_grant[2])
         old = [s for s in self.acked if s < floor]
         self.acked.difference_update(old)
         self._acked_below += len(old)
@@ -800,6 +804,10 @@ class EdgeNode(Node):
         via = parse_via(p)
         if via is not None and (via == self.node_id or via in self._targets_down):
             return "local"
+        if (via is not None or parse_peer(p) is not None) and self._closing_grant is not None:
+            # The last peer session's fragments are not all stored yet: their grant would be
+            # replaced, and the peer's re-sends (their only copy) refused. Local meanwhile.
+            return "local"
         return p
 
     def _relayed(self) -> bool:
@@ -807,13 +815,23 @@ class EdgeNode(Node):
         not lost); once it is lost they go to the cloud directly."""
         return parse_via(self.mode) is not None and not self._relay_lost.is_set()
 
-    def _relay_wanted(self) -> str | None:
-        """The peer that relays this edge's stream now: ``peer:<p>`` fuses and relays its
-        fragments, ``cloud-via:<p>`` forwards its frames until it is lost."""
-        peer = parse_peer(self.mode)
-        if peer is not None:
-            return peer
-        return parse_via(self.mode) if self._relayed() else None
+    def _relay_wanted(self) -> tuple[str, str, int, int | None] | None:
+        """What a peer may relay of this edge's stream now, as (peer, kind, first seq, end seq or
+        None): ``peer:<p>`` fuses and relays its fragments, ``cloud-via:<p>`` forwards its frames
+        until it is lost; a peer session that ended leaves the seqs the peer made granted until
+        the cloud has stored them all (its re-sends are their only copy)."""
+        with self._lock:
+            start = self._session_ref[2] if self._session_ref is not None else self.pipeline.next_seq
+            peer = parse_peer(self.mode)
+            if peer is not None:
+                return peer, "fragments", start, None
+            via = parse_via(self.mode)
+            if via is not None and not self._relay_lost.is_set():
+                return via, "frames", start, None
+            closing = self._closing_grant
+            if closing is not None and all(s in self.acked for s in range(closing[2], closing[3] or 0)):
+                self._closing_grant = closing = None  # all stored: the grant can go
+            return closing
 
     def _sync_grant(self, *, refresh: bool = False, force: bool = False) -> None:
         """Tell the cloud which peer may relay this edge's stream (``RelayGrant``; the cloud
@@ -825,16 +843,27 @@ class EdgeNode(Node):
             want = self._relay_wanted()
             if not force and want == self._granted and not (refresh and want is not None):
                 return
-            with self._lock:
-                start = self._session_ref[2] if self._session_ref is not None else self.pipeline.next_seq
-            session = self.offload_session
-            grant = RelayGrant(edge_id=self.node_id, relay=want, session=session, seq_start=start)
+            if want is None:
+                with self._lock:
+                    start = self.pipeline.next_seq
+                session = self.offload_session
+                grant = RelayGrant(edge_id=self.node_id, relay=None, session=session, seq_start=start)
+            else:
+                peer, kind, start, end = want
+                grant = RelayGrant(
+                    edge_id=self.node_id,
+                    relay=peer,
+                    session=self.offload_session,
+                    seq_start=start,
+                    seq_end=end,
+                    kind=kind,  # type: ignore[arg-type]
+                )
             key = self.keys.relay_grant(self.node_id)
             payload = self._seal(key, encode(grant, limits=self.limits))
             try:
                 self.session.put(key, payload, congestion_control=BLOCK)
             except zenoh.ZError as e:  # (re-sent by the next refresh while a peer relays)
-                self.log.warning("relay grant (%s) not sent: %s", want or "none", e)
+                self.log.warning("relay grant (%s) not sent: %s", grant.relay or "none", e)
                 return
             with self._lock:
                 self.bytes_sent += len(payload)
@@ -978,6 +1007,10 @@ class EdgeNode(Node):
                     f"{self.mode} {why} before the cloud stored its fragments of session {end.session}"
                 )
                 return
+        peer = parse_peer(self.mode)
+        if peer is not None and next_seq > self._session_start_seq():
+            with self._lock:  # its fragments stay granted until stored (see _relay_wanted)
+                self._closing_grant = (peer, "fragments", self._session_start_seq_locked(), next_seq)
         self.fragments_remote += next_seq - self.pipeline.next_seq
         if not end_of_stream and self._last_frame is not None:
             self.pipeline.resume(
@@ -990,8 +1023,11 @@ class EdgeNode(Node):
 
     def _session_start_seq(self) -> int:
         with self._lock:
-            assert self._session_ref is not None
-            return self._session_ref[2]
+            return self._session_start_seq_locked()
+
+    def _session_start_seq_locked(self) -> int:
+        assert self._session_ref is not None
+        return self._session_ref[2]
 
     def _wait_stored(self, seqs: range, timeout_s: float) -> str | None:
         """Wait until the cloud has acknowledged every fragment in ``seqs`` (a peer relays them):
@@ -1100,6 +1136,11 @@ class EdgeNode(Node):
             durable = self._durable
             ref = self._session_ref
             session = self.offload_session
+            peer = parse_peer(self.mode)
+            if peer is not None and ref is not None and durable is not None and durable[1] > ref[2]:
+                # The peer's fragments up to the durable point stand (those after it are made
+                # again here): they stay granted until stored (see _relay_wanted).
+                self._closing_grant = (peer, "fragments", ref[2], durable[1])
             # From here on that session's progress is ignored: nothing kept is let go under us.
             self.mode = "local"
         self._sync_grant()  # the peer's late relays of the session are refused from now on

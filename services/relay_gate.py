@@ -10,10 +10,12 @@ sample in only from the peer its origin currently names, from the grant's first 
 
 A relayed sample with no grant for it yet is held (the grant and the relay travel different
 ways, and a restarted cloud has no grant until the origin's next refresh), for at most
-``wait_s`` and ``max_bytes`` in all; one still not granted then is refused: logged and counted,
-never acknowledged (a forged relay must not make the true peer let go of a good fragment). A
-refused relayed fragment stays in its peer's outbox; the origin's own copy, once stored and
-acknowledged, takes it out.
+``wait_s`` and ``max_bytes`` per relaying peer (a forger fills only its own share); one still
+not granted then is refused: logged and counted, never acknowledged (a forged relay must not
+make the true peer let go of a good fragment). A grant names the kind it allows (a peer's
+fragments, or frames it forwards) and, once its session ended, the seqs the peer made: its
+re-sends of those are taken until they are stored. A refused relayed fragment stays in its
+peer's outbox until an ack of that seq (the origin's own copy, say) takes it out.
 
 Pure bookkeeping, no I/O and no lock: the caller serialises the calls and hands released frames
 on in the order they are returned (a session's frames must keep their order).
@@ -28,12 +30,12 @@ from typing import Any
 
 from proto import RelayGrant
 
-__all__ = ["Held", "RelayGate"]
+__all__ = ["RELAY_GRANT_WAIT_S", "RELAY_HELD_MAX_BYTES", "Held", "RelayGate"]
 
 #: How long a relayed sample waits for its origin's grant (the origin refreshes it every
 #: telemetry interval, 1 s by default).
 RELAY_GRANT_WAIT_S = 5.0
-#: The held samples' bytes in all; past it a sample with no grant is refused at once.
+#: The held samples' bytes per relaying peer; past it its sample with no grant is refused at once.
 RELAY_HELD_MAX_BYTES = 64 << 20
 
 
@@ -60,13 +62,17 @@ class RelayGate:
         self.wait_s, self.max_bytes, self.clock = wait_s, max_bytes, clock
         self.grants: dict[str, RelayGrant] = {}
         self.held: list[Held] = []
-        self.held_bytes = 0
+        self.held_bytes: dict[str, int] = {}  # per relaying peer
         self.refused = 0
         self.last_refused = ""
 
     def allows(self, h: Held) -> bool:
         g = self.grants.get(h.origin)
-        return g is not None and g.relay == h.relay and (h.seq is None or h.seq >= g.seq_start)
+        if g is None or g.relay != h.relay:
+            return False
+        if h.seq is None:  # a forwarded frame: an open cloud-via session's
+            return g.kind == "frames" and g.seq_end is None
+        return g.kind == "fragments" and g.seq_start <= h.seq and (g.seq_end is None or h.seq < g.seq_end)
 
     def grant(self, g: RelayGrant) -> list[Held]:
         """Record ``g`` (it replaces the origin's last one); the held samples it allows, in the
@@ -79,31 +85,39 @@ class RelayGate:
         refused if the held bytes would pass ``max_bytes``."""
         if self.allows(h):
             return [h], None
-        if self.held_bytes + h.size > self.max_bytes:
-            return [], self._refuse(h, "too much held already")
+        if self.held_bytes.get(h.relay, 0) + h.size > self.max_bytes:
+            return [], self._refuse(h, f"{h.relay} has too much held already")
         h.t_s = self.clock()
         self.held.append(h)
-        self.held_bytes += h.size
+        self.held_bytes[h.relay] = self.held_bytes.get(h.relay, 0) + h.size
         return [], None
 
-    def expire(self) -> list[Held]:
-        """Refuse the held samples that waited ``wait_s`` for a grant; they are returned."""
+    def expire(self) -> tuple[list[Held], list[Held]]:
+        """(allowed by now, refused): the held samples a grant allows (it came meanwhile) are
+        handed on; those that waited ``wait_s`` without one are refused."""
         now = self.clock()
+        ready = self._take(self.allows)
         old = self._take(lambda h: now - h.t_s >= self.wait_s)
         for h in old:
             self._refuse(h, f"no grant within {self.wait_s:g} s")
-        return old
+        return ready, old
 
     def _take(self, pick: Callable[[Held], bool]) -> list[Held]:
         out = [h for h in self.held if pick(h)]
         if out:
             self.held = [h for h in self.held if not pick(h)]
-            self.held_bytes = sum(h.size for h in self.held)
+            self.held_bytes = {}
+            for h in self.held:
+                self.held_bytes[h.relay] = self.held_bytes.get(h.relay, 0) + h.size
         return out
 
     def _refuse(self, h: Held, why: str) -> Held:
         g = self.grants.get(h.origin)
-        named = "no grant" if g is None else f"granted {g.relay or 'no peer'} from fragment {g.seq_start}"
+        if g is None:
+            named = "no grant"
+        else:
+            span = f"fragments {g.seq_start}.." + ("" if g.seq_end is None else str(g.seq_end - 1))
+            named = f"granted {g.relay or 'no peer'} ({g.kind}; {span})"
         self.refused += 1
         self.last_refused = f"{h.key}: {h.origin} has {named} ({why})"
         return h

@@ -301,7 +301,7 @@ def test_a_relay_is_taken_only_from_the_peer_its_origin_named(tmp_path: Path) ->
     clock[0] += 5.0
     node._expire_relays()
     st = node.stats()
-    assert st["relays_refused"] == 1 and "granted p1 from fragment 0" in st["last_relay_refused"]
+    assert st["relays_refused"] == 1 and "granted p1 (fragments; fragments 0..)" in st["last_relay_refused"]
     assert node.store.count() == 2 and ("edge-1", 2, "rejected") not in sess.acks()  # type: ignore[union-attr]
     grant(None, 3)  # the session ended: p1's late relay is not taken any more
     relay("p1", 3)
@@ -322,7 +322,7 @@ def test_frames_forwarded_through_a_peer_wait_for_the_grant_and_keep_their_order
     node._on_frames(_Sample(encode(end), key))  # type: ignore[arg-type]
     node._on_frames(_Sample(encode(other), key))  # type: ignore[arg-type]
     assert node.frames_inbox.qsize() == 0
-    g = RelayGrant(edge_id="edge-1", relay="p1", session=4, seq_start=0)
+    g = RelayGrant(edge_id="edge-1", relay="p1", session=4, seq_start=0, kind="frames")
     node._on_relay_grant(_Sample(encode(g), node.keys.relay_grant("edge-1")))  # type: ignore[arg-type]
     assert [node.frames_inbox.get_nowait().session for _ in range(2)] == [4, 5]
     # Its own frames need no grant.

@@ -286,7 +286,15 @@ stream_heads = st.one_of(
     ),
 )
 
-relay_grants = st.builds(RelayGrant, edge_id=ids, relay=st.none() | ids, session=nonneg, seq_start=nonneg)
+relay_grants = st.builds(
+    RelayGrant,
+    edge_id=ids,
+    relay=st.none() | ids,
+    session=nonneg,
+    seq_start=nonneg,
+    seq_end=st.none() | nonneg,
+    kind=st.sampled_from(["fragments", "frames"]),
+)
 
 MESSAGES: dict[type[Message], st.SearchStrategy[Message]] = {
     Fragment: fragments(),
@@ -412,6 +420,8 @@ def random_message(cls: type[Message], rng: np.random.Generator) -> Message:
             relay=_maybe(rng, _rng_id(rng)),
             session=int(rng.integers(0, 10**6)),
             seq_start=int(rng.integers(0, 10**6)),
+            seq_end=_maybe(rng, int(rng.integers(0, 10**6))),
+            kind=str(rng.choice(["fragments", "frames"])),
         )
     if cls is Telemetry:
         return Telemetry(

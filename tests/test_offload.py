@@ -1052,3 +1052,97 @@ def test_a_restarted_scheduler_whose_clock_is_behind_is_followed(small_scene: Pa
     edge._check_scheduler()  # (its token's going unheard) silent for decision_timeout_s
     decide("cloud", 5)
     assert edge.placement == "cloud" and edge.decision_seq == 5
+
+
+class _GatedCloud:
+    """_RelayCloud with the cloud's real RelayGate in front of relayed fragments; ``restart``
+    gives it a fresh gate (a restarted cloud holds no grant)."""
+
+    def __init__(self, bus: FakeBus, keys: Keys) -> None:
+        from services.relay_gate import RelayGate
+
+        self.bus, self.keys, self.up = bus, keys, True
+        self.store: dict[tuple[str, int], Fragment] = {}
+        self.gate = RelayGate(wait_s=0.5)
+        self.lock = threading.Lock()
+        bus.subs.append((zenoh.KeyExpr(keys.fragments_all()), self._own))
+        bus.subs.append((zenoh.KeyExpr(keys.relay_fragments_all()), self._relay))
+        bus.subs.append((zenoh.KeyExpr(keys.relay_grants_all()), self._grant))
+
+    def restart(self) -> None:
+        from services.relay_gate import RelayGate
+
+        with self.lock:
+            self.gate = RelayGate(wait_s=0.5)
+            self.up = True
+
+    def _store(self, data: bytes) -> None:
+        frag = decode(data, Fragment)
+        self.store.setdefault((frag.edge_id, frag.seq), frag)
+        ack = Ack(edge_id=frag.edge_id, seq=frag.seq, status="stored")
+        self.bus.deliver(self.keys.ack(frag.edge_id), encode(ack))
+
+    def _own(self, sample: _Sample) -> None:
+        if self.up:
+            self._store(sample.payload.to_bytes())
+
+    def _relay(self, sample: _Sample) -> None:
+        from services.relay_gate import Held
+
+        if not self.up:
+            return
+        parts = str(sample.key_expr).split("/")
+        with self.lock:
+            h = Held(parts[4], parts[6], int(parts[8]), str(sample.key_expr), sample.payload.to_bytes(), 1)
+            ready, _ = self.gate.offer(h)
+            more, _ = self.gate.expire()
+        for h in ready + more:
+            self._store(h.item)
+
+    def _grant(self, sample: _Sample) -> None:
+        if not self.up:
+            return
+        with self.lock:
+            ready = self.gate.grant(decode(sample.payload.to_bytes(), RelayGrant))
+        for h in ready:
+            self._store(h.item)
+
+
+def test_a_peer_sessions_fragments_stay_granted_until_the_cloud_stored_them(
+    small_scene: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The cloud is down as a peer session ends, so the session's close times out waiting for
+    its acks and leaves the fragments to the peer's re-sends; the cloud comes back restarted
+    (no grant). The close revoked the grant, and every re-send was refused: frames 0-34 of 36
+    missing while the edge reported done (a review's reproduction). Now the peer's seqs stay
+    granted, refreshed every telemetry interval, until all are stored."""
+    import services.edge as edge_mod
+
+    monkeypatch.setattr(edge_mod, "PEER_STORED_WAIT_S", 1.0)
+    bus = FakeBus()
+    keys = Keys("local")
+    cloud = _GatedCloud(bus, keys)
+    peer, edge, threads = _start_peer_pair(bus, small_scene, tmp_path)
+    down_at = None
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            if down_at is None and edge.frames_done >= SMALL_FRAMES - 8:
+                cloud.up = False  # down as the session nears its end
+                down_at = time.time()
+            if down_at is not None and not cloud.up and edge.mode == "local" and time.time() - down_at > 2.5:
+                cloud.restart()  # back after the close gave up waiting
+            stored = cloud.up and not any(len(b) for b in peer.relay_outboxes.values())
+            if edge.state in ("done", "error") and stored and edge._granted is None:
+                break  # (the grant goes at the telemetry tick after the last ack)
+            time.sleep(0.01)
+    finally:
+        edge.stop.set()
+        peer.stop.set()
+        for t in threads:
+            t.join(10)
+    assert down_at is not None and edge.state == "done"
+    frags = [f for (e, _), f in sorted(cloud.store.items()) if e == "edge0"]
+    got = sorted(np.concatenate([f.frame_indices for f in frags]).tolist()) if frags else []
+    assert got == list(range(SMALL_FRAMES)), sorted(set(range(SMALL_FRAMES)) - set(got))
+    assert edge._closing_grant is None and edge._granted is None  # all stored: the grant went
