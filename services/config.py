@@ -34,7 +34,7 @@ from proto.codec import Limits
 MAX_SECONDS = 1e7
 
 
-def _seconds_at_most(value: Any, name: str) -> Any:
+def _seconds_at_most(value: Any) -> Any:
     if isinstance(value, (int, float)) and not isinstance(value, bool) and value > MAX_SECONDS:
         raise ValueError(f"must be at most {MAX_SECONDS:.0e} s (about 116 days), got {value:g}")
     return value
@@ -49,7 +49,7 @@ class _Section(BaseModel):
     @field_validator("*", mode="after")
     @classmethod
     def _seconds_bounded(cls, value: Any, info: ValidationInfo) -> Any:
-        return _seconds_at_most(value, info.field_name) if str(info.field_name).endswith("_s") else value
+        return _seconds_at_most(value) if str(info.field_name).endswith("_s") else value
 
 
 class ZenohSection(_Section):
@@ -450,7 +450,7 @@ class Settings(BaseSettings):
     @field_validator("telemetry_interval_s", mode="after")
     @classmethod
     def _interval_bounded(cls, value: float) -> float:
-        return _seconds_at_most(value, "telemetry_interval_s")
+        return _seconds_at_most(value)
 
     @model_validator(mode="after")
     def _fragments_fit(self) -> Settings:

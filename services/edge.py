@@ -843,21 +843,15 @@ class EdgeNode(Node):
             want = self._relay_wanted()
             if not force and want == self._granted and not (refresh and want is not None):
                 return
-            if want is None:
-                with self._lock:
-                    start = self.pipeline.next_seq
-                session = self.offload_session
-                grant = RelayGrant(edge_id=self.node_id, relay=None, session=session, seq_start=start)
-            else:
-                peer, kind, start, end = want
-                grant = RelayGrant(
-                    edge_id=self.node_id,
-                    relay=peer,
-                    session=self.offload_session,
-                    seq_start=start,
-                    seq_end=end,
-                    kind=kind,  # type: ignore[arg-type]
-                )
+            peer, kind, start, end = want or (None, "fragments", self.pipeline.next_seq, None)
+            grant = RelayGrant(
+                edge_id=self.node_id,
+                relay=peer,
+                session=self.offload_session,
+                seq_start=start,
+                seq_end=end,
+                kind=kind,  # type: ignore[arg-type]
+            )
             key = self.keys.relay_grant(self.node_id)
             payload = self._seal(key, encode(grant, limits=self.limits))
             try:
@@ -1007,10 +1001,10 @@ class EdgeNode(Node):
                     f"{self.mode} {why} before the cloud stored its fragments of session {end.session}"
                 )
                 return
-        peer = parse_peer(self.mode)
-        if peer is not None and next_seq > self._session_start_seq():
+        peer, start = parse_peer(self.mode), self._session_start_seq()
+        if peer is not None and next_seq > start:
             with self._lock:  # its fragments stay granted until stored (see _relay_wanted)
-                self._closing_grant = (peer, "fragments", self._session_start_seq_locked(), next_seq)
+                self._closing_grant = (peer, "fragments", start, next_seq)
         self.fragments_remote += next_seq - self.pipeline.next_seq
         if not end_of_stream and self._last_frame is not None:
             self.pipeline.resume(
@@ -1023,11 +1017,8 @@ class EdgeNode(Node):
 
     def _session_start_seq(self) -> int:
         with self._lock:
-            return self._session_start_seq_locked()
-
-    def _session_start_seq_locked(self) -> int:
-        assert self._session_ref is not None
-        return self._session_ref[2]
+            assert self._session_ref is not None
+            return self._session_ref[2]
 
     def _wait_stored(self, seqs: range, timeout_s: float) -> str | None:
         """Wait until the cloud has acknowledged every fragment in ``seqs`` (a peer relays them):
