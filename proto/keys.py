@@ -20,6 +20,7 @@ __all__ = [
     "node_id_from_key",
     "parse_fragment_key",
     "parse_relay_fragment_key",
+    "parse_relay_frames_key",
     "validate_segment",
 ]
 
@@ -240,6 +241,16 @@ def parse_relay_fragment_key(key: str) -> tuple[str, str, str, int]:
             f"relayed fragment key {key!r} has seq {parts[8]!r}, not a canonical non-negative integer"
         )
     return parts[2], peer_id, origin_id, _parsed_seq(parts[8], key)
+
+
+def parse_relay_frames_key(key: str) -> tuple[str, str, str]:
+    """``edgerecon/v1/<site>/edge/<peer>/relay/<origin>/frames`` -> ``(site, peer, origin)``."""
+    parts = _split(key)
+    if len(parts) != 8 or parts[3] != "edge" or parts[5] != "relay" or parts[7] != "frames":
+        raise BadKey(
+            f"key {key!r} is not a forwarded frames key ({ROOT}/<site>/edge/<peer>/relay/<origin>/frames)"
+        )
+    return parts[2], validate_segment(parts[4], "peer_id"), validate_segment(parts[6], "origin_id")
 
 
 def _parsed_seq(text: str, key: str) -> int:

@@ -54,7 +54,7 @@ from proto import (
     encode,
 )
 from proto.errors import BadKey
-from proto.keys import edge_id_from_key, parse_fragment_key, parse_relay_fragment_key
+from proto.keys import edge_id_from_key, parse_fragment_key, parse_relay_fragment_key, parse_relay_frames_key
 from proto.sealing import SealingError, is_sealed, load_key, open_sealed
 from scheduler.profiles import load_profile
 from services.config import Settings
@@ -69,6 +69,15 @@ TRACE_FRAGMENTS = 5000  # the latest fragments whose latency breakdown is kept (
 #: (a transient disk error); after the last, it is left in the store, where a restart finds it.
 READ_RETRY_S = (0.2, 0.5, 1.0, 2.0)
 TIMELINE_STAGES = 5000  # the first main-thread stages kept with their start times (cloud_stats.json)
+
+
+def _relay_frames_of(key: str) -> tuple[str, str] | None:
+    """``(peer, origin)`` of a forwarded frames key, None for any other key."""
+    try:
+        _site, peer_id, origin_id = parse_relay_frames_key(key)
+    except BadKey:
+        return None
+    return peer_id, origin_id
 
 
 def _set_thread_nice(nice: int) -> None:
@@ -573,10 +582,10 @@ class CloudNode(Node):
     # -- offloaded frames ---------------------------------------------------------------------
     def _on_frames(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        parts = key.split("/")
-        if len(parts) == 8 and parts[5] == "relay":  # a peer forwards them (cloud-via:<peer>)
+        relayed = _relay_frames_of(key)
+        if relayed is not None:  # a peer forwards them (cloud-via:<peer>)
             data = sample.payload.to_bytes()
-            self._relay_in(Held(parts[4], parts[6], None, key, (data, 0.0), len(data)))
+            self._relay_in(Held(relayed[0], relayed[1], None, key, (data, 0.0), len(data)))
             return
         self._frames_in(key, sample.payload.to_bytes())
 
@@ -602,11 +611,11 @@ class CloudNode(Node):
     def _frames_key_of(self, key: str, edge_id: str) -> str | None:
         """Where ``edge_id``'s frames may arrive: its own ``edge/<id>/frames``, or, forwarded by a
         peer (``cloud-via:<peer>``), that peer's ``edge/<peer>/relay/<id>/frames``."""
-        parts = key.split("/")
+        relayed = _relay_frames_of(key)
         try:
-            if len(parts) == 8 and parts[5] == "relay":
-                return self.keys.relay_frames(parts[4], edge_id)
-            return self.keys.frames(edge_id)
+            return (
+                self.keys.frames(edge_id) if relayed is None else self.keys.relay_frames(relayed[0], edge_id)
+            )
         except BadKey:
             return None
 
@@ -676,6 +685,7 @@ class CloudNode(Node):
             queue_depth=self.backlog() + self.frames_inbox.qsize(),
             frames_behind=0,
             exec_ms={
+                # (a copy of the bounded deque, not an islice: the main thread appends meanwhile)
                 "fragment": float(np.mean(list(self.fusion.fuse_ms)[-20:])) if self.fusion.fuse_ms else 0.0
             }
             | (

@@ -559,6 +559,14 @@ class EdgeNode(Node):
                     self._prune_acked_locked()
             if item is None and ack.seq in self._progress:
                 self._advance_durable_locked()  # a peer's relayed fragment is now stored
+            self._end_closing_grant_locked()
+
+    def _end_closing_grant_locked(self) -> None:
+        """Let an ended peer session's grant go once the cloud has stored all its seqs (the next
+        ``_sync_grant`` then revokes it)."""
+        closing = self._closing_grant
+        if closing is not None and all(s in self.acked for s in range(closing[2], closing[3] or 0)):
+            self._closing_grant = None
 
     def _prune_acked_locked(self) -> None:
         """Let go of the stored seqs below the open session's first (or, with none open, below
@@ -828,10 +836,7 @@ class EdgeNode(Node):
             via = parse_via(self.mode)
             if via is not None and not self._relay_lost.is_set():
                 return via, "frames", start, None
-            closing = self._closing_grant
-            if closing is not None and all(s in self.acked for s in range(closing[2], closing[3] or 0)):
-                self._closing_grant = closing = None  # all stored: the grant can go
-            return closing
+            return self._closing_grant
 
     def _sync_grant(self, *, refresh: bool = False, force: bool = False) -> None:
         """Tell the cloud which peer may relay this edge's stream (``RelayGrant``; the cloud
@@ -1005,6 +1010,7 @@ class EdgeNode(Node):
         if peer is not None and next_seq > start:
             with self._lock:  # its fragments stay granted until stored (see _relay_wanted)
                 self._closing_grant = (peer, "fragments", start, next_seq)
+                self._end_closing_grant_locked()  # (all may be stored already)
         self.fragments_remote += next_seq - self.pipeline.next_seq
         if not end_of_stream and self._last_frame is not None:
             self.pipeline.resume(
@@ -1132,6 +1138,7 @@ class EdgeNode(Node):
                 # The peer's fragments up to the durable point stand (those after it are made
                 # again here): they stay granted until stored (see _relay_wanted).
                 self._closing_grant = (peer, "fragments", ref[2], durable[1])
+                self._end_closing_grant_locked()
             # From here on that session's progress is ignored: nothing kept is let go under us.
             self.mode = "local"
         self._sync_grant()  # the peer's late relays of the session are refused from now on

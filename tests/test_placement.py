@@ -27,7 +27,7 @@ from bench.placement import (
 )
 from proto import Keys
 from proto.errors import BadKey
-from proto.keys import edge_id_from_key, parse_fragment_key, parse_relay_fragment_key
+from proto.keys import edge_id_from_key, parse_fragment_key, parse_relay_fragment_key, parse_relay_frames_key
 from services.config import Settings
 from services.edge import CpuThrottle, LinkError, LinkShaper, TokenBucket
 from services.orchestrator import edge_parts, edge_settings
@@ -123,6 +123,16 @@ def test_peer_keys_and_relay_key_round_trip() -> None:
             parse_relay_fragment_key(bad)
     with pytest.raises(BadKey):
         k.peer_frames("e0", "e/1")
+    assert parse_relay_frames_key(k.relay_frames("e1", "e0")) == ("s1", "e1", "e0")
+    for bad in (
+        k.frames("e0"),
+        k.relay_fragment("e1", "e0", 3),
+        "edgerecon/v1/s1/edge/e1/peer/e0/frames",
+        "edgerecon/v1/s1/edge/e1/relay/e.0/frames",
+        "edgerecon/v1/s1/node/e1/relay/e0/frames",
+    ):
+        with pytest.raises(BadKey):
+            parse_relay_frames_key(bad)
     assert edge_id_from_key(k.frames("e0")) == "e0"
     # cloud-via:<peer>: the origin hands frames to the peer under its own keys, the peer puts
     # them on under its own; neither matches the cloud's edge/*/frames nor a peer's frames.
