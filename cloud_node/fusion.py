@@ -36,7 +36,7 @@ from cloud_node.loop_closure import (
 )
 from cloud_node.place_recognition import PlaceIndex, PlaceParams, Vocabulary
 from cloud_node.ply import MeshArrays
-from cloud_node.posegraph import PoseGraph, PoseGraphParams, so3_exp, so3_log
+from cloud_node.posegraph import PoseGraph, PoseGraphParams, information_in_frame, so3_exp, so3_log
 from cloud_node.registration import (
     RegistrationParams,
     RegistrationResult,
@@ -1084,8 +1084,15 @@ class CloudFusion:
         info = res.information if np.all(np.isfinite(res.information)) and res.information.any() else None
         if info is None:
             return
+        # Registered against the world map, its information is about the world origin; the
+        # constraint from ``ref`` needs it about that fragment's (not the identity where ``ref``
+        # is not the anchor's first fragment, e.g. seq 0 came late or a restart's replay order).
         self.graph.add_loop(
-            ref, (em.edge_id, first), np.linalg.inv(a.T_world_frag) @ b.T_world_frag, info, True
+            ref,
+            (em.edge_id, first),
+            np.linalg.inv(a.T_world_frag) @ b.T_world_frag,
+            information_in_frame(info, a.T_world_frag),
+            True,
         )
 
     # -- outputs -----------------------------------------------------------------------------

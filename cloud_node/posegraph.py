@@ -231,6 +231,25 @@ def information_from_points(points: np.ndarray) -> np.ndarray:
     return info
 
 
+def information_in_frame(information: np.ndarray, T_w_a: np.ndarray) -> np.ndarray:
+    """An Open3D-convention information matrix about frame w's origin, re-expressed about frame a.
+
+    ``Adᵀ Ω Ad`` with ``Ad = [[R, 0], [[t]× R, R]]`` of ``T_w_a`` in the (ω, t) order: a twist in
+    a is ``Ad`` times the twist in w. A constraint from node a needs its information in a's frame
+    (what ``information_from_points`` gives for points in a), but a registration against the
+    world map measures it about the world origin.
+    """
+    T = _as_rigid(T_w_a, "T_w_a")
+    info = _check_information(information, "information")
+    R, t = T[:3, :3], T[:3, 3]
+    ad = np.zeros((6, 6))
+    ad[:3, :3] = R
+    ad[3:, :3] = _skew(t) @ R
+    ad[3:, 3:] = R
+    out = ad.T @ info @ ad
+    return (out + out.T) / 2.0
+
+
 def isotropic_information(n_points: float = 1000.0, radius_m: float = 1.0) -> np.ndarray:
     """Expected Open3D information of ``n_points`` spread evenly on a sphere of ``radius_m``.
 

@@ -18,6 +18,7 @@ from cloud_node.posegraph import (
     PoseGraphError,
     PoseGraphParams,
     information_from_points,
+    information_in_frame,
     isotropic_information,
     so3_exp,
     so3_log,
@@ -100,6 +101,30 @@ def test_information_matches_open3d_convention():
         o3d.pipelines.registration.get_information_matrix_from_point_clouds(pcd, pcd, 0.01, np.eye(4))
     )
     np.testing.assert_allclose(ours, theirs, rtol=1e-9, atol=1e-6)
+
+
+def test_information_about_the_world_is_re_expressed_about_a_node():
+    """A map-to-world registration measures its information about the world origin (Open3D's
+    matrix of the points as the world has them); the cloud's join constraint starts at a
+    fragment whose pose is not the identity, so it needs the matrix of the same points in that
+    fragment's frame. Taken as it was, it weighed rotation against translation about the wrong
+    point: here the two differ by far more than rounding."""
+    rng = np.random.default_rng(5)
+    pts_a = rng.uniform(-1, 1, (400, 3)) + np.array([0.2, 0.1, 1.5])
+    T_w_a = np.eye(4)
+    T_w_a[:3, :3] = so3_exp(np.array([[0.3, -0.8, 0.5]]))[0]
+    T_w_a[:3, 3] = [2.0, -1.0, 0.7]
+    pts_w = pts_a @ T_w_a[:3, :3].T + T_w_a[:3, 3]
+    pcd_w = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_w))
+    info_w = np.asarray(
+        o3d.pipelines.registration.get_information_matrix_from_point_clouds(pcd_w, pcd_w, 0.01, np.eye(4))
+    )
+    want = information_from_points(pts_a)
+    np.testing.assert_allclose(information_in_frame(info_w, T_w_a), want, rtol=1e-9, atol=1e-6)
+    assert np.abs(info_w - want).max() > 0.1 * np.abs(want).max()  # (the frame matters)
+    np.testing.assert_allclose(information_in_frame(want, np.eye(4)), want)
+    with pytest.raises(PoseGraphError):
+        information_in_frame(np.full((6, 6), np.nan), T_w_a)
 
 
 # ------------------------------------------------------------------------------ solving
