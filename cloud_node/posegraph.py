@@ -25,10 +25,11 @@ Two solvers:
 Odometry edges (consecutive fragments of one edge) and loops added with ``certain=True`` are
 never down-weighted. The graph may hold several disconnected components (edges not joined yet);
 each gets one fixed reference node. Loops between different odometry chains ("bridges") are only
-used when at least ``min_bridge_loops`` of them agree on how the chains sit relative to each
-other: a single loop between two chains fits exactly whatever it says, so nothing could ever
-reject it. When chains are bridged, a chain without fixed nodes is first moved rigidly by the
-agreed alignment, so chains may start in unrelated frames (e.g. each edge in its own).
+used when at least ``min_bridge_loops`` of them, between distinct pairs of nodes, agree on how
+the chains sit relative to each other: a single loop between two chains fits exactly whatever it
+says, so nothing could ever reject it. When chains are bridged, a chain without fixed nodes is
+first moved rigidly by the agreed alignment, so chains may start in unrelated frames (e.g. each
+edge in its own).
 """
 
 from __future__ import annotations
@@ -463,12 +464,15 @@ class PoseGraph:
                 ]
                 if len(agree) > len(best):
                     best, best_T = agree, T
-            if len(best) >= p.min_bridge_loops:
-                support.append((len(best), ca, cb, best_T))
+            # Loops agree as independent evidence only between different pairs of nodes: the
+            # same loop twice (or two measurements of one pair) is one vote.
+            votes = len({frozenset((self.loops[lid2].key_a, self.loops[lid2].key_b)) for lid2 in best})
+            if votes >= p.min_bridge_loops:
+                support.append((votes, ca, cb, best_T))
             else:
                 for lid, _, _ in props:
                     dropped[lid] = (
-                        f"bridges two chains with only {len(best)} agreeing loop(s) "
+                        f"bridges two chains with only {votes} agreeing loop(s) between distinct fragments "
                         f"(min_bridge_loops={p.min_bridge_loops})"
                     )
         # Join chains greedily, best-supported bridge first (a maximum spanning forest); a

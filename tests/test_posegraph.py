@@ -315,6 +315,21 @@ def test_single_bridging_loop_is_not_trusted():
     assert res1.accepted_loops == [lid] and len(res1.components) == 1
 
 
+def test_the_same_bridging_loop_twice_is_one_vote():
+    """Two copies of one loop (or two measurements between the same two fragments) are not two
+    independent loops agreeing: they counted as two, and a single wrong bridge passed
+    ``min_bridge_loops=2`` (the cloud-algorithms review: a 5-node chain moved by 5 m)."""
+    _, g, loops, _ = _two_chains(np.eye(4))
+    a, b, T = loops[0]
+    ids = [g.add_loop(a, b, T, INFO), g.add_loop(b, a, np.linalg.inv(T), INFO)]
+    res = g.optimise(PoseGraphParams(min_bridge_loops=2))
+    assert sorted(res.rejected_loops) == sorted(ids) and len(res.components) == 2
+    a2, b2, T2 = loops[1]
+    ids.append(g.add_loop(a2, b2, T2, INFO))  # a second, distinct pair that agrees
+    res2 = g.optimise(PoseGraphParams(min_bridge_loops=2))
+    assert sorted(res2.accepted_loops) == sorted(ids) and len(res2.components) == 1
+
+
 # ------------------------------------------------------------------------------ bad input
 def test_bad_input_raises_clear_errors():
     g = PoseGraph()
