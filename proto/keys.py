@@ -19,6 +19,7 @@ __all__ = [
     "edge_id_from_key",
     "node_id_from_key",
     "parse_fragment_key",
+    "parse_peer_done_key",
     "parse_relay_fragment_key",
     "parse_relay_frames_key",
     "validate_segment",
@@ -241,6 +242,14 @@ def parse_relay_fragment_key(key: str) -> tuple[str, str, str, int]:
             f"relayed fragment key {key!r} has seq {parts[8]!r}, not a canonical non-negative integer"
         )
     return parts[2], peer_id, origin_id, _parsed_seq(parts[8], key)
+
+
+def parse_peer_done_key(key: str) -> tuple[str, str, str]:
+    """``edgerecon/v1/<site>/edge/<peer>/peer/<origin>/done`` -> ``(site, peer, origin)``."""
+    parts = _split(key)
+    if len(parts) != 8 or parts[3] != "edge" or parts[5] != "peer" or parts[7] != "done":
+        raise BadKey(f"key {key!r} is not a peer's answer key ({ROOT}/<site>/edge/<peer>/peer/<origin>/done)")
+    return parts[2], validate_segment(parts[4], "peer_id"), validate_segment(parts[6], "origin_id")
 
 
 def parse_relay_frames_key(key: str) -> tuple[str, str, str]:

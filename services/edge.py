@@ -72,7 +72,7 @@ from proto import (
     decode,
     encode,
 )
-from proto.keys import node_id_from_key
+from proto.keys import edge_id_from_key, node_id_from_key, parse_peer_done_key
 from proto.sealing import load_key, open_sealed, seal
 from scheduler.policy import is_step, rate_window
 from scheduler.profiles import load_profile
@@ -348,6 +348,9 @@ class EdgeNode(Node):
         self.frames_resumed = 0  # frames skipped at start: the cloud had them stored
         self.stream_continued = False  # a camera's stream went on after the stored fragments
         self.frames_dropped = 0
+        # Acks and offload answers refused: on a key not naming this edge, or from a peer this
+        # edge does not offload to (see _on_peer_done).
+        self.answers_refused = 0
         self.raw_rgbd_bytes = 0
         self.t_run_start = time.time()
         self.t_run_end: float | None = None
@@ -516,11 +519,42 @@ class EdgeNode(Node):
 
     # -- messages in -------------------------------------------------------------------------
     def _on_ack(self, sample: zenoh.Sample) -> None:
+        """The cloud's answers on ``ack/<edge>``: the key must name the edge the answer is for."""
+        key = str(sample.key_expr)
         try:
             ack = decode(sample.payload.to_bytes(), (Ack, OffloadDone, OffloadProgress), limits=self.limits)
+            if edge_id_from_key(key) != ack.edge_id:
+                raise ProtoError(f"it answers for {ack.edge_id}")
         except ProtoError as e:
-            self.log.warning("refused ack on %s: %s", sample.key_expr, e)
+            self._refuse_answer(key, e)
             return
+        self._on_answer(ack)
+
+    def _on_peer_done(self, sample: zenoh.Sample) -> None:
+        """A peer's answers to this edge's offload session, on ``edge/<peer>/peer/<me>/done``:
+        only its session's progress and close, only from the peer that session offloads to
+        (any edge may put under its own keys: an Ack there, or another peer's answer, would
+        let it drop this edge's unstored fragments or close its session)."""
+        key = str(sample.key_expr)
+        try:
+            _site, peer_id, origin_id = parse_peer_done_key(key)
+            msg = decode(sample.payload.to_bytes(), (OffloadDone, OffloadProgress), limits=self.limits)
+            if origin_id != self.node_id or msg.edge_id != self.node_id:
+                raise ProtoError(f"it answers for {msg.edge_id}")
+            with self._lock:
+                current = parse_peer(self.mode)
+            if peer_id != current:
+                raise ProtoError(f"this edge offloads to {current or 'no peer'} now")
+        except ProtoError as e:
+            self._refuse_answer(key, e)
+            return
+        self._on_answer(msg)
+
+    def _refuse_answer(self, key: str, e: ProtoError) -> None:
+        self.answers_refused += 1
+        self.log.warning("refused answer on %s: %s", key, e)
+
+    def _on_answer(self, ack: Ack | OffloadDone | OffloadProgress) -> None:
         if isinstance(ack, OffloadProgress):
             if ack.edge_id == self.node_id:
                 with self._lock:
@@ -1374,7 +1408,7 @@ class EdgeNode(Node):
         s = self.session
         subs = [
             s.declare_subscriber(self.keys.acks_all(), self._on_ack),
-            s.declare_subscriber(self.keys.peer_done_for(self.node_id), self._on_ack),
+            s.declare_subscriber(self.keys.peer_done_for(self.node_id), self._on_peer_done),
             s.declare_subscriber(self.keys.decision(self.node_id), self._on_decision),
             s.declare_subscriber(self.keys.peer_frames_for(self.node_id), self._on_peer_frames),
             s.declare_subscriber(self.keys.peer_forward_for(self.node_id), self._on_peer_forward),
@@ -1563,6 +1597,7 @@ class EdgeNode(Node):
             "offload_errors": self.offload_errors,
             "offload_fallbacks": self.offload_fallbacks,
             "last_offload_fallback": self.last_offload_fallback,
+            "answers_refused": self.answers_refused,
             "frames_replayed": self.frames_replayed,
             "replay_kept": len(self.replay),
             "fragments_acked": acked,

@@ -26,7 +26,18 @@ from edge_node.pipeline import EdgeParams
 from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
 from edge_node.sources.tum import write_tum_folder
 from evaluation import ate, read_tum_trajectory
-from proto import Ack, Fragment, FramePacket, Keys, OffloadEnd, OffloadProgress, RelayGrant, decode, encode
+from proto import (
+    Ack,
+    Fragment,
+    FramePacket,
+    Keys,
+    OffloadDone,
+    OffloadEnd,
+    OffloadProgress,
+    RelayGrant,
+    decode,
+    encode,
+)
 from services.config import Settings
 from services.edge import EdgeNode
 from services.offload_worker import OffloadWorkers
@@ -867,6 +878,65 @@ def _offline_edge(scene_dir: Path, tmp_path: Path) -> tuple[EdgeNode, FakeBus]:
 def _ack(edge: EdgeNode, seq: int) -> None:
     ack = Ack(edge_id=edge.node_id, seq=seq, status="stored")
     edge._on_ack(_Sample(edge.keys.ack(edge.node_id), encode(ack)))  # type: ignore[arg-type]
+
+
+def test_only_the_peer_offloaded_to_answers_on_its_done_key(small_scene: Path, tmp_path: Path) -> None:
+    """Any edge may put under its own keys, so ``edge/<X>/peer/<me>/done`` reaches this edge
+    from every X. That key went to the cloud's ack handler: an Ack there made the edge drop its
+    unstored fragments (and a peer's relayed ones, their only copy), and any edge's progress or
+    close for a guessed session number released kept frames or closed a cloud session (the
+    security review's reproductions). Now only the session's own peer is heard there, and only
+    its progress and close; an ack must come on the ack key of the edge it names."""
+    edge, _bus = _offline_edge(small_scene, tmp_path)
+    keys = edge.keys
+    for seq in range(3):
+        edge.outbox.add(seq, keys.fragment(edge.node_id, seq), b"fragment", time.time())
+
+    def put(key: str, msg: Any) -> None:
+        edge._on_peer_done(_Sample(key, encode(msg))) if "/peer/" in key else edge._on_ack(
+            _Sample(key, encode(msg))  # type: ignore[arg-type]
+        )
+
+    for seq in range(3):  # an Ack on another edge's done key, and one on another edge's ack key
+        put(keys.peer_done("edge9", edge.node_id), Ack(edge_id=edge.node_id, seq=seq, status="stored"))
+        put(keys.ack("edge9"), Ack(edge_id=edge.node_id, seq=seq, status="stored"))
+    assert edge.outbox.seqs() == [0, 1, 2] and not edge.acked
+
+    edge.placement = "cloud"
+    edge._start_offload("cloud")
+    for i in range(4):
+        edge.replay.add(i, "k", b"frame", time.time())
+    progress = OffloadProgress(
+        edge_id=edge.node_id,
+        session=edge.offload_session,
+        fragment_seq=3,
+        packets_before=4,
+        T_edge_cam_last=np.eye(4),
+    )
+    done = OffloadDone(
+        edge_id=edge.node_id,
+        session=edge.offload_session,
+        next_fragment_seq=10**12,
+        frames_processed=0,
+        frames_lost=0,
+        packets_processed=4,
+        T_edge_cam_last=np.eye(4),
+    )
+    put(keys.peer_done("edge9", edge.node_id), progress)  # a cloud session: no peer answers it
+    put(keys.peer_done("edge9", edge.node_id), done)
+    assert edge._durable is None and not edge._progress and not edge._done.is_set() and len(edge.replay) == 4
+    assert edge.answers_refused == 8
+
+    edge.mode = "peer:edge1"  # (as _start_offload("peer:edge1") leaves it)
+    put(keys.peer_done("edge9", edge.node_id), progress)
+    assert not edge._progress
+    put(keys.peer_done("edge1", edge.node_id), progress)  # the session's own peer is heard
+    assert list(edge._progress) == [3]  # (durable once the cloud has stored the peer's fragment 3)
+    put(keys.peer_done("edge1", edge.node_id), done)
+    assert edge._done.is_set() and edge._done_msg == done
+    assert edge.answers_refused == 9
+    _ack(edge, 0)  # the cloud's own ack still counts
+    assert edge.outbox.seqs() == [1, 2] and 0 in edge.acked
 
 
 def _liveliness(edge: EdgeNode, alive: bool, node: str = "cloud") -> None:

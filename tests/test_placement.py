@@ -27,7 +27,13 @@ from bench.placement import (
 )
 from proto import Keys
 from proto.errors import BadKey
-from proto.keys import edge_id_from_key, parse_fragment_key, parse_relay_fragment_key, parse_relay_frames_key
+from proto.keys import (
+    edge_id_from_key,
+    parse_fragment_key,
+    parse_peer_done_key,
+    parse_relay_fragment_key,
+    parse_relay_frames_key,
+)
 from services.config import Settings
 from services.edge import CpuThrottle, LinkError, LinkShaper, TokenBucket
 from services.orchestrator import edge_parts, edge_settings
@@ -124,6 +130,9 @@ def test_peer_keys_and_relay_key_round_trip() -> None:
     with pytest.raises(BadKey):
         k.peer_frames("e0", "e/1")
     assert parse_relay_frames_key(k.relay_frames("e1", "e0")) == ("s1", "e1", "e0")
+    assert parse_peer_done_key(k.peer_done("e1", "e0")) == ("s1", "e1", "e0")
+    with pytest.raises(BadKey):
+        parse_peer_done_key(k.peer_frames("e0", "e1"))
     for bad in (
         k.frames("e0"),
         k.relay_fragment("e1", "e0", 3),
