@@ -191,11 +191,21 @@ class SchedulerNode(Node):
         return stamp_s + offset_s
 
     def _on_telemetry(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
         try:
             tel = decode(sample.payload.to_bytes(), Telemetry, limits=self.limits)
+            # A node speaks only for itself: under access control its own key is all it may put,
+            # but the payload names the node (one edge could else remove another from
+            # scheduling, price the cloud out, or offer a fast peer that does not exist).
+            if node_id_from_key(key) != tel.node_id:
+                raise ProtoError(f"it says it is from {tel.node_id}")
+            if (tel.role == "cloud") != (tel.node_id == self.settings.cloud.id):
+                raise ProtoError(
+                    f"role {tel.role} from {tel.node_id} (the cloud is {self.settings.cloud.id})"
+                )
         except ProtoError as e:
             self.telemetry_rejected += 1
-            self.log.warning("refused telemetry on %s: %s", sample.key_expr, e)
+            self.log.warning("refused telemetry on %s: %s", key, e)
             return
         self.telemetry_received += 1
         prof = self._profile(tel.profile, tel.node_id)

@@ -1229,7 +1229,7 @@ def test_scheduler_service_decides_at_once_for_a_new_edge() -> None:
 
     class Sample:
         def __init__(self, tel: Telemetry) -> None:
-            self.key_expr = "t"
+            self.key_expr = _tel_key(tel)
             self.payload = zenoh.ZBytes(encode(tel))
 
     def tel(node: str, frames_left: int, link_bps: float = 10e6, lan_bps: float | None = None) -> Telemetry:
@@ -1289,7 +1289,7 @@ def test_telemetry_is_retimed_to_the_schedulers_clock_so_an_edge_whose_clock_is_
 
     class Sample:
         def __init__(self, tel: Telemetry) -> None:
-            self.key_expr = "t"
+            self.key_expr = _tel_key(tel)
             self.payload = zenoh.ZBytes(encode(tel))
 
     now = [1_000_000.0]
@@ -1426,7 +1426,9 @@ def test_unmeasured_targets_are_priced_for_the_edges_frame_size_as_soon_as_an_ed
             **kw,  # type: ignore[arg-type]
         )
         payload = encode(tel, limits=node.limits)
-        node._on_telemetry(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload), key_expr="k"))
+        node._on_telemetry(
+            SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload), key_expr=_tel_key(tel))
+        )
 
     report("edge2", "edge", "bench-host", t0, exec_ms={}, frames_left=0, link_rate_bps=100e6, frame_px=19200)
     report("cloud", "cloud", "cloud-gpu-server", t0, exec_ms={})
@@ -1602,13 +1604,21 @@ def _edge_telemetry(**kw: object) -> Telemetry:
     return Telemetry(**fields)  # type: ignore[arg-type]
 
 
+def _tel_key(tel: Telemetry) -> str:
+    """Where ``tel``'s node puts its telemetry (the scheduler takes a node's own key only)."""
+    from proto import Keys
+    from services.config import Settings
+
+    return Keys(Settings().site).telemetry(tel.node_id)
+
+
 class _TelSample:
     def __init__(self, tel: Telemetry) -> None:
         import zenoh
 
         from proto import encode
 
-        self.key_expr = "t"
+        self.key_expr = _tel_key(tel)
         self.payload = zenoh.ZBytes(encode(tel))
 
 
@@ -1706,3 +1716,36 @@ def test_a_profile_the_scheduler_cannot_load_is_named_once(
     warned = [r.getMessage() for r in caplog.records if "does not load here" in r.getMessage()]
     assert len(warned) == 2 and node.policy.edges == {}
     assert set(node.stats()["profiles_not_loaded"]) == {"/nonexistent/board.toml", str(binary)}
+
+
+def test_a_node_speaks_only_for_itself() -> None:
+    """Telemetry is taken from a node's own key only, and the cloud's role from the cloud only.
+    The scheduler believed the payload: from its own key (all the access control lets it put)
+    one edge removed another from scheduling (frames_left 0), priced the cloud out, and offered
+    a fast peer that did not exist, to which the other edge was then sent (the security
+    review's reproduction)."""
+    import zenoh
+
+    from proto import encode
+    from services.config import Settings
+    from services.scheduler_service import SchedulerNode
+
+    node = SchedulerNode(Settings())
+
+    class On:
+        def __init__(self, key_node: str, tel: Telemetry) -> None:
+            self.key_expr = _tel_key(_edge_telemetry(node_id=key_node))
+            self.payload = zenoh.ZBytes(encode(tel))
+
+    node._on_telemetry(_TelSample(_edge_telemetry(node_id="edge0", frames_left=9)))
+    assert "edge0" in node.policy.edges
+    node._on_telemetry(On("edge1", _edge_telemetry(node_id="edge0", frames_left=0)))
+    assert "edge0" in node.policy.edges  # not removed by edge1's word
+    node._on_telemetry(On("edge1", _edge_telemetry(node_id="ghost", frames_left=0)))
+    node._on_telemetry(_TelSample(_edge_telemetry(node_id="edge1", role="cloud", exec_ms={"frame": 1e5})))
+    assert "ghost" not in node.policy.targets and "edge1" not in node.policy.targets
+    node._on_telemetry(_TelSample(_edge_telemetry(node_id="cloud", role="edge", frames_left=9)))
+    assert "cloud" not in node.policy.edges
+    assert node.stats()["telemetry_rejected"] == 4
+    node._on_telemetry(_TelSample(_edge_telemetry(node_id="cloud", role="cloud", profile="cloud-gpu-server")))
+    assert "cloud" in node.policy.targets
