@@ -20,6 +20,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 _o3c = o3d.core
 _CPU = _o3c.Device("CPU:0")
+# A frame starts (or restarts) a track only with this much of its depth in range: a frame with
+# none taken as the reference left every later frame lost.
+MIN_REFERENCE_DEPTH_FRACTION = 0.01
 _METHODS = {
     "hybrid": o3d.t.pipelines.odometry.Method.Hybrid,
     "point_to_plane": o3d.t.pipelines.odometry.Method.PointToPlane,
@@ -289,8 +292,14 @@ class FrameToFrameTracker:
         """Continue a track from this frame (source index ``index``, if known) at this pose
         (after another node tracked meanwhile)."""
         color, depth_m = self._prepare(color, depth_m)
-        ref = _Keyframe(to_rgbd_image(color, depth_m), np.asarray(T_world_cam, np.float64), color, depth_m)
-        self._prev = self._keyframe = ref
+        if self._usable_depth(depth_m):
+            ref = _Keyframe(
+                to_rgbd_image(color, depth_m), np.asarray(T_world_cam, np.float64), color, depth_m
+            )
+            self._prev = self._keyframe = ref
+        else:  # no reference to track against: the next frame with depth starts here
+            self._prev = self._keyframe = None
+            self._T_start = np.asarray(T_world_cam, np.float64).copy()
         self._velocity = np.eye(4)
         self._lost_streak = 0
         self._prev_index = index
@@ -359,6 +368,12 @@ class FrameToFrameTracker:
                     T_step, fitness, rmse, seeded = T2, f2, r2, True
         return T_step, fitness, rmse, seeded
 
+    def _usable_depth(self, depth_m: np.ndarray) -> bool:
+        """Whether a (tracking-size) depth image can be a reference: at least
+        ``MIN_REFERENCE_DEPTH_FRACTION`` of its pixels within (0, depth_max_m]."""
+        valid = np.count_nonzero((depth_m > 0) & (depth_m <= self.params.depth_max_m))
+        return valid >= MIN_REFERENCE_DEPTH_FRACTION * depth_m.size
+
     def _steps(self, index: int | None) -> int:
         """Camera frames from the reference to this one: the constant-velocity model's steps.
 
@@ -380,8 +395,14 @@ class FrameToFrameTracker:
         self.frames += 1
         if self._prev is None:
             T = self._T_start.copy()
+            if not self._usable_depth(depth_m):
+                # Not a reference: every later frame would be lost against it (a sensor
+                # warming up, a covered lens). The first frame with depth starts the track.
+                self.lost += 1
+                return TrackResult(T, False, 0.0, 0.0)
             self._prev = self._keyframe = _Keyframe(rgbd, T, color, depth_m)
             self._prev_index = index
+            self._force_seed = True  # no velocity yet: the next step is seeded from features
             return TrackResult(T, True, 1.0, 0.0, keyframe=True)
 
         cur = _Keyframe(rgbd, np.eye(4), color, depth_m)

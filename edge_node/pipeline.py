@@ -233,7 +233,7 @@ class EdgeStats:
     frames_integrated: int = 0
     frames_skipped: int = 0  # tracked fine, but not fused: nothing new in view
     frames_lost: int = 0
-    frames_no_depth: int = 0  # integrated, but no depth within (0, depth_max_m]: nothing fused
+    frames_no_depth: int = 0  # integrated or lost, with no depth within (0, depth_max_m]: nothing fused
     frames_recovered: int = 0
     keyframes: int = 0
     fragments: int = 0
@@ -469,6 +469,9 @@ class EdgePipeline:
         else:
             frag.lost += 1
             self.stats.frames_lost += 1
+            depth = frame.depth_m
+            if not np.any((depth > 0) & (depth <= self.params.fusion.depth_max_m)):
+                self.stats.frames_no_depth += 1  # (why it is lost, most likely)
         t2 = time.perf_counter()
         self.stats.add_stage("integrate", (t2 - t1) * 1e3)
 

@@ -25,7 +25,9 @@ or ``"pseudo_gt_depth"`` (points seen by the ground-truth depth and poses, for r
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -239,3 +241,14 @@ def mesh_metrics(
         n_rec_points=len(rec_pts),
         n_ref_points=len(ref_pts),
     )
+
+
+def ply_vertex_count(path: Path) -> int | None:
+    """The vertex count a PLY file's header declares (None: no such file, or no count)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+    except OSError:
+        return None
+    declared = re.search(rb"element vertex (\d+)", head) if head.startswith(b"ply") else None
+    return int(declared.group(1)) if declared else None

@@ -215,7 +215,12 @@ def _mesh_views(run_dir: Path, T_est: np.ndarray | None, page: _Page) -> None:
     if not path.is_file():
         page.note("mesh.ply not found: no mesh views")
         return
-    mesh = o3d.io.read_triangle_mesh(str(path))
+    from evaluation.mesh import ply_vertex_count
+
+    # (Open3D's reader warns on the console about a mesh of no vertices: not read then)
+    mesh = (
+        o3d.io.read_triangle_mesh(str(path)) if ply_vertex_count(path) != 0 else o3d.geometry.TriangleMesh()
+    )
     if len(mesh.triangles) == 0:
         page.note("mesh.ply has no triangles: no mesh views")
         return

@@ -126,6 +126,31 @@ def _run(settings, dataset: str, out: Path, edges: int) -> None:
         raise typer.Exit(130) from None
     _print_summary(report)
     console.print(f"wrote {escape(str(out))}/mesh.ply, trajectory.txt, report.json, report.html, config.json")
+    verdict, empty = _reconstruction_verdict(report, out / "mesh.ply")
+    if verdict:
+        console.print(f"[{'red' if empty else 'yellow'}]{escape(verdict)}[/]")
+    if empty:
+        raise typer.Exit(1)
+
+
+def _reconstruction_verdict(report: dict[str, Any], mesh_path: Path) -> tuple[str, bool]:
+    """A line for a run that made little or nothing, and whether it made nothing (an empty
+    mesh: the run fails). Its cause is in the edges' logs; the counts say which."""
+    from evaluation.mesh import ply_vertex_count
+
+    frames = int(report.get("frames") or 0)
+    lost = sum(int(e.get("frames_lost") or 0) for e in report["per_edge"].values())
+    no_depth = sum(int(e.get("frames_no_depth") or 0) for e in report["per_edge"].values())
+    counts = f"{lost} of {frames} frames lost by tracking, {no_depth} with no depth in range"
+    if ply_vertex_count(mesh_path) == 0:
+        return (
+            f"no reconstruction: the mesh is empty ({counts}; a dataset's depth_scale or a covered lens? "
+            f"see {mesh_path.parent}/run/logs/edge*.log)",
+            True,
+        )
+    if frames and lost > frames / 2:
+        return f"most frames were not tracked ({counts}): the mesh holds little of the scene", False
+    return "", False
 
 
 def lap_warning(frames: int, laps: float) -> str:

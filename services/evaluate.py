@@ -16,6 +16,7 @@ import numpy as np
 import open3d as o3d
 
 from evaluation import ate, mesh_metrics, read_tum_trajectory, rpe, surface_from_depth
+from evaluation.mesh import ply_vertex_count
 
 
 def pseudo_gt_surface(dataset: Path, frame_stride: int = 10, voxel_size_m: float = 0.01) -> np.ndarray:
@@ -40,8 +41,10 @@ def _read_mesh(path: Path) -> o3d.geometry.TriangleMesh:
         head = fh.read(4096)
     if not head.startswith(b"ply"):
         raise ValueError(f"{path}: not a PLY file (it does not start with 'ply')")
-    mesh = o3d.io.read_triangle_mesh(str(path))
     declared = re.search(rb"element vertex (\d+)", head)
+    if ply_vertex_count(path) == 0:
+        return o3d.geometry.TriangleMesh()  # (Open3D's reader warns on the console about it)
+    mesh = o3d.io.read_triangle_mesh(str(path))
     if declared and int(declared.group(1)) > 0 and not mesh.has_vertices():
         raise ValueError(f"{path}: unreadable PLY (the header declares {int(declared.group(1))} vertices)")
     return mesh

@@ -32,6 +32,7 @@ import pytest
 
 from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
 from edge_node.sources.tum import write_tum_folder
+from evaluation.mesh import ply_vertex_count
 
 REPO = Path(__file__).resolve().parents[1]
 _SCRIPT = Path(sys.executable).with_name("edgerecon")
@@ -636,22 +637,45 @@ def test_a_run_port_held_by_another_program_is_one_line(cases_root: Path, tmp_pa
         _check(case, _in_process(case, folder))
 
 
+def _run_without_depth(
+    cases_root: Path, folder: Path, out: Path, *, frames: int
+) -> subprocess.CompletedProcess[str]:
+    """``edgerecon run`` (one edge) of the good folder with its first ``frames`` depth images zero."""
+    shutil.copytree(cases_root / "good", folder)
+    for png in sorted((folder / "depth").iterdir())[:frames]:
+        shape = cv2.imread(str(png), cv2.IMREAD_UNCHANGED).shape
+        cv2.imwrite(str(png), np.zeros(shape, np.uint16))
+    args = ["run", "--dataset", str(folder), "--out", str(out), "--edges", "1", "--quiet"]
+    return subprocess.run(
+        [*CLI, *args], capture_output=True, text=True, timeout=180, cwd=REPO, env=_clean_env()
+    )
+
+
 def test_a_first_frame_with_no_depth_in_range_is_fused_as_nothing(cases_root: Path, tmp_path: Path) -> None:
     """Frame 0's depth all zero (a covered lens; depth in other units looks the same): Open3D's
     "No block is touched" ended the edge on it (exit 1, the error line Open3D's memory dump).
     Now the frame fuses nothing, the edge says why once in its log, and the run goes on."""
-    folder = tmp_path / "no-depth"
-    shutil.copytree(cases_root / "good", folder)
-    first = sorted((folder / "depth").iterdir())[0]
-    shape = cv2.imread(str(first), cv2.IMREAD_UNCHANGED).shape
-    cv2.imwrite(str(first), np.zeros(shape, np.uint16))
     out = tmp_path / "out"
-    args = ["run", "--dataset", str(folder), "--out", str(out), "--edges", "1", "--quiet"]
-    proc = subprocess.run(
-        [*CLI, *args], capture_output=True, text=True, timeout=180, cwd=REPO, env=_clean_env()
-    )
+    proc = _run_without_depth(cases_root, tmp_path / "no-depth", out, frames=1)
     assert proc.returncode == 0, proc.stderr[-2000:]
     report = json.loads((out / "report.json").read_text())
     assert report["per_edge"]["edge0"]["frames_no_depth"] >= 1
+    # The track starts at frame 1 (frame 0 as its reference lost every later frame; the 6
+    # frames move fast: 3 lost with frame 0 intact too).
+    assert report["per_edge"]["edge0"]["frames_lost"] <= N_FRAMES // 2, report["per_edge"]["edge0"]
+    assert ply_vertex_count(out / "mesh.ply")
     log = (out / "run" / "logs" / "edge0.log").read_text()
     assert "has no depth within 0-4 m" in log and "depth_scale" in log
+
+
+def test_a_run_that_fuses_nothing_fails_and_says_why(cases_root: Path, tmp_path: Path) -> None:
+    """Every depth image zero: the run printed its summary and "wrote mesh.ply" (a mesh of no
+    vertices) and exited 0, the cause only in the edge's log. Now it ends with one line naming
+    the lost and depthless frames and the log, and exit 1."""
+    out = tmp_path / "out"
+    proc = _run_without_depth(cases_root, tmp_path / "no-depth-at-all", out, frames=N_FRAMES)
+    text = " ".join((proc.stdout + proc.stderr).split())
+    assert proc.returncode == 1, text[-2000:]
+    assert "no reconstruction: the mesh is empty" in text and "with no depth in range" in text, text[-2000:]
+    assert "Read PLY failed" not in text
+    assert ply_vertex_count(out / "mesh.ply") == 0

@@ -256,3 +256,31 @@ def test_motion_model_counts_the_frames_dropped_between_tracked_ones(
         assert max(errs) < 0.05 and tracker.lost == 0
     else:
         assert max(errs) > 0.10
+
+
+def test_a_track_starts_at_the_first_frame_with_depth(room: SyntheticSource) -> None:
+    """Frames 0-2 without depth (a sensor warming up, a lens cap): the first became the tracker's
+    only reference and keyframe, and every later frame was lost against it, good depth or not
+    (the edge review: 29 of 30 frames lost, an empty mesh, exit 0). Now those frames are lost
+    (and counted as having no depth), and the track starts at frame 3. The same after a
+    hand-over (``reset``) on a frame with no depth."""
+    pipe = EdgePipeline("e0", room.intrinsics, EdgeParams(fragment_frames=50, orb_features=0))
+    for i in range(3):
+        f = room.frame(i)
+        pipe.process(dataclasses.replace(f, depth_m=np.zeros_like(f.depth_m)))
+    for i in range(3, 20):
+        pipe.process(room.frame(i))
+    st = pipe.stats
+    assert st.frames_lost == 3 and st.frames_no_depth == 3 and st.frames_integrated >= 3
+    T3 = room.frame(3).T_world_cam_gt
+    err = _rel(_rel(T3, room.frame(19).T_world_cam_gt), pipe.T_edge_cam_last)
+    assert np.linalg.norm(err[:3, 3]) < 0.07, err  # tracked from frame 3 on (lost: stays at I)
+
+    tr = FrameToFrameTracker(room.intrinsics.matrix(), TrackingParams())
+    f5 = room.frame(5)
+    T5 = f5.T_world_cam_gt
+    tr.reset(f5.color, np.zeros_like(f5.depth_m), T5, index=5)
+    results = [tr.track(room.frame(i).color, room.frame(i).depth_m, index=i) for i in range(6, 12)]
+    assert all(r.ok for r in results)
+    err = _rel(_rel(T5, room.frame(11).T_world_cam_gt), np.linalg.inv(T5) @ results[-1].T_world_cam)
+    assert np.linalg.norm(err[:3, 3]) < 0.07, err
