@@ -327,6 +327,51 @@ def ate(
     )
 
 
+# A trajectory pins the rotation of a position-only fit when it spreads this far (standard
+# deviation along its main axis, metres) and its second axis this fraction of the first.
+SURFACE_ALIGN_MIN_SPREAD_M = 0.1
+SURFACE_ALIGN_MIN_RATIO = 0.1
+
+
+def pose_alignment(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
+    """The rigid ``T_gt_est`` fitted to matched poses, orientations included: the rotation is
+    the chordal mean of ``R_gt_i R_est_iᵀ``, the translation the mean of ``t_gt_i − R t_est_i``.
+    Determined by a single pose, where positions alone leave the rotation free."""
+    T_est = _check_poses(T_est, "T_est")
+    T_gt = _check_poses(T_gt, "T_gt")
+    if len(T_est) != len(T_gt) or len(T_est) == 0:
+        raise TrajectoryError(f"pose_alignment needs matched poses, got {len(T_est)} and {len(T_gt)}")
+    M = np.einsum("nij,nkj->ik", T_gt[:, :3, :3], T_est[:, :3, :3])  # Σ R_gt R_estᵀ
+    U, _, Vt = np.linalg.svd(M)
+    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    R = U @ S @ Vt
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.mean(T_gt[:, :3, 3] - T_est[:, :3, 3] @ R.T, axis=0)
+    return T
+
+
+def surface_alignment(
+    ts_est: np.ndarray, T_est: np.ndarray, ts_gt: np.ndarray, T_gt: np.ndarray, max_dt_s: float = 0.02
+) -> tuple[np.ndarray, str]:
+    """How to bring a reconstruction into the ground truth's frame: ``(T_gt_est, method)``.
+
+    ``"positions"``: the ATE's Umeyama fit, where the camera path spreads enough to pin its
+    rotation; ``"poses"`` (:func:`pose_alignment`) on a short or nearly straight path, where it
+    does not (a correct 30-frame mesh scored F 0.00 turned 118° by the position fit, 0.99
+    aligned by its poses), and with fewer than 3 matched frames.
+    """
+    P_est, P_gt = _matched(ts_est, T_est, ts_gt, T_gt, max_dt_s)
+    if len(P_est) == 0:
+        raise TrajectoryError(f"no estimated pose matches the ground truth within {max_dt_s} s")
+    p = P_est[:, :3, 3]
+    if len(p) >= 3:
+        sd = np.linalg.svd(p - p.mean(axis=0), compute_uv=False) / math.sqrt(len(p))
+        if sd[0] >= SURFACE_ALIGN_MIN_SPREAD_M and sd[1] >= SURFACE_ALIGN_MIN_RATIO * sd[0]:
+            return ate(ts_est, T_est, ts_gt, T_gt, max_dt_s).T_gt_est, "positions"
+    return pose_alignment(P_est, P_gt), "poses"
+
+
 def _rigid_inv(T: np.ndarray) -> np.ndarray:
     """Inverse of a stack of rigid transforms (N,4,4)."""
     R = T[:, :3, :3]

@@ -17,6 +17,7 @@ import open3d as o3d
 
 from evaluation import ate, mesh_metrics, read_tum_trajectory, rpe, surface_from_depth
 from evaluation.mesh import ply_vertex_count
+from evaluation.trajectory import surface_alignment
 
 
 def pseudo_gt_surface(dataset: Path, frame_stride: int = 10, voxel_size_m: float = 0.01) -> np.ndarray:
@@ -68,12 +69,13 @@ def evaluate(
     ts_gt, T_gt = read_tum_trajectory(gt_path)
     ts_est, T_est = read_tum_trajectory(traj_path)
     out: dict[str, Any] = {"trajectory_frames": len(ts_est), "groundtruth_frames": len(ts_gt)}
-    T_gt_est = np.eye(4)
     if len(ts_est) >= 3:
         a = ate(ts_est, T_est, ts_gt, T_gt)
         r = rpe(ts_est, T_est, ts_gt, T_gt)
         out |= a.as_dict() | r.as_dict()
-        T_gt_est = a.T_gt_est
+    # The mesh is scored in the ground truth's frame (by the poses where the path is too short
+    # to pin the rotation of the ATE's position fit).
+    T_gt_est, out["surface_alignment"] = surface_alignment(ts_est, T_est, ts_gt, T_gt)
     mesh = _read_mesh(mesh_path)
     gt_mesh = dataset / "gt_mesh.ply"
     if gt_mesh.exists():

@@ -470,3 +470,41 @@ def test_redkitchen_gt_against_offset_copy() -> None:
     unaligned = ate(ts, T_est, ts, T_gt, align=False)
     assert unaligned.ate_rmse_m == pytest.approx(0.01 * math.sqrt(3.0), abs=1e-12)
     assert rpe(ts, T_est, ts, T_gt).rpe_trans_rmse_m < 1e-9
+
+
+def test_a_short_path_is_aligned_to_the_ground_truth_by_its_poses() -> None:
+    """A few centimetres of nearly straight path pin the rotation of a position-only fit hardly
+    at all: the mesh of a correct 30-frame run was scored turned 118° (F-score 0.00; aligned by
+    its poses 0.99, the edge review). Such a path is aligned by its poses; a path that spreads
+    keeps the ATE's fit."""
+    from evaluation.trajectory import pose_alignment, surface_alignment
+
+    rng = np.random.default_rng(3)
+    T_world = np.eye(4)  # where the estimate's frame sits in the ground truth's
+    T_world[:3, :3] = Rotation.from_euler("xyz", [20, -70, 35], degrees=True).as_matrix()
+    T_world[:3, 3] = [1.0, -2.0, 0.5]
+
+    def path(n: int, length_m: float, radius_m: float) -> np.ndarray:
+        T = np.tile(np.eye(4), (n, 1, 1))
+        for i in range(n):
+            a = i / n * length_m / max(radius_m, 1e-9)
+            T[i, :3, :3] = Rotation.from_euler("y", a).as_matrix()
+            T[i, :3, 3] = [radius_m * math.sin(a), 0.01 * rng.standard_normal(), radius_m * (1 - math.cos(a))]
+        return T
+
+    ts = np.arange(30) / 30.0
+    for n, length_m, radius_m, want in ((30, 0.05, 2.0, "poses"), (30, 6.0, 1.0, "positions")):
+        T_gt = path(n, length_m, radius_m)
+        T_est = np.linalg.inv(T_world) @ T_gt  # exact, in its own frame
+        T_est[:, :3, 3] += 0.002 * rng.standard_normal((n, 3))
+        T, method = surface_alignment(ts[:n], T_est, ts[:n], T_gt)
+        assert method == want
+        err = np.linalg.inv(T_world) @ T
+        assert np.linalg.norm(err[:3, 3]) < 0.02 and Rotation.from_matrix(
+            err[:3, :3]
+        ).magnitude() < math.radians(1)
+    T, method = surface_alignment(ts[:1], T_est[:1], ts[:1], T_gt[:1])  # one frame: its pose
+    assert method == "poses" and np.allclose(T, T_gt[0] @ np.linalg.inv(T_est[0]))
+    np.testing.assert_allclose(
+        pose_alignment(T_est[:1], T_gt[:1]), T_gt[0] @ np.linalg.inv(T_est[0]), atol=1e-12
+    )
