@@ -351,6 +351,8 @@ class EdgeNode(Node):
         # Acks and offload answers refused: on a key not naming this edge, or from a peer this
         # edge does not offload to (see _on_peer_done).
         self.answers_refused = 0
+        # Frames the cloud or a peer could not track, from its answers to this edge's sessions.
+        self.frames_lost_remote = 0
         self.raw_rgbd_bytes = 0
         self.t_run_start = time.time()
         self.t_run_end: float | None = None
@@ -1013,6 +1015,7 @@ class EdgeNode(Node):
                 why = f"kept none of the {end.frames_sent} frames of offload session {end.session}"
             self._fall_back(f"{self.mode} {why}")
             return
+        self.frames_lost_remote += done.frames_lost  # (tracking lost on the target)
         # Never behind our own count: a target that lost the session must not reuse numbers.
         next_seq = max(done.next_fragment_seq, self.pipeline.next_seq)
         T = done.T_edge_cam_last if done.T_edge_cam_last is not None else self.pipeline.T_edge_cam_last
@@ -1580,7 +1583,8 @@ class EdgeNode(Node):
             "cache_hits": st.cache_hits,
             "cache_hit_ratio": st.cache_hits / st.cache_accesses if st.cache_accesses else None,
             "cache_bytes_saved_raw": st.cache_bytes_saved_raw,
-            "frames_lost": st.frames_lost,
+            "frames_lost": st.frames_lost + self.frames_lost_remote,
+            "frames_lost_remote": self.frames_lost_remote,
             "frames_no_depth": st.frames_no_depth,
             "frames_recovered": st.frames_recovered,
             "keyframes": st.keyframes,

@@ -939,6 +939,27 @@ def test_only_the_peer_offloaded_to_answers_on_its_done_key(small_scene: Path, t
     assert edge.outbox.seqs() == [1, 2] and 0 in edge.acked
 
 
+def test_frames_the_target_could_not_track_count_as_lost(small_scene: Path, tmp_path: Path) -> None:
+    """The cloud's or a peer's answer to a session says how many of its frames it lost; the
+    edge reported only its own (3 lost where 29 were, in the edge review's run)."""
+    edge, _bus = _offline_edge(small_scene, tmp_path)
+    edge.placement = "cloud"
+    edge._start_offload("cloud")
+    done = OffloadDone(
+        edge_id=edge.node_id,
+        session=edge.offload_session,
+        next_fragment_seq=edge.pipeline.next_seq,
+        frames_processed=0,
+        frames_lost=4,
+        packets_processed=0,
+        T_edge_cam_last=np.eye(4),
+    )
+    edge._on_ack(_Sample(edge.keys.ack(edge.node_id), encode(done)))  # type: ignore[arg-type]
+    edge._end_offload(end_of_stream=False)
+    st = edge.stats()
+    assert st["frames_lost_remote"] == 4 and st["frames_lost"] == 4 + edge.pipeline.stats.frames_lost
+
+
 def _liveliness(edge: EdgeNode, alive: bool, node: str = "cloud") -> None:
     kind = zenoh.SampleKind.PUT if alive else zenoh.SampleKind.DELETE
     edge._on_liveliness(_Sample(edge.keys.alive(node), b"", kind))  # type: ignore[arg-type]
