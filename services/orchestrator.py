@@ -189,6 +189,15 @@ class LocalCluster:
                 bad = [ln.split("SourceError: ", 1)[1] for ln in lines if "SourceError: " in ln]
                 if bad:
                     raise SourceError(bad[-1].strip())
+                # A service refuses bad input with one "error: ..." line and status 2 (an edge
+                # whose part of the dataset does not open, say): bad input here too.
+                said = [ln.split("error: ", 1)[1] for ln in lines if ln.startswith("error: ")]
+                if rc == 2 and said:
+                    raise (
+                        SourceError(said[-1].strip())
+                        if p.role == "edge"
+                        else RunConfigError(said[-1].strip())
+                    )
                 why = _last_words(lines)
                 raise RunError(f"{p.node_id} exited with status {rc}: {why} (log: {p.log_path})")
 

@@ -651,6 +651,27 @@ def _run_without_depth(
     )
 
 
+def test_a_bad_frame_where_an_edges_part_starts_is_bad_input(cases_root: Path, tmp_path: Path) -> None:
+    """Each edge opens its own part; an 8-bit depth PNG where edge1's part starts ended the run
+    as "run failed: edge1 exited with status 2" (exit 1), where one edge finding it mid-run
+    gives the file's one line and exit 2 (the edge review). Now the same."""
+    folder = tmp_path / "bad-part"
+    shutil.copytree(cases_root / "good", folder)
+    third = sorted((folder / "depth").iterdir())[N_FRAMES // 2]
+    depth = cv2.imread(str(third), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(third), (depth // 256).astype(np.uint8))
+    out = tmp_path / "out"
+    args = ["run", "--dataset", str(folder), "--out", str(out), "--edges", "2", "--quiet"]
+    proc = subprocess.run(
+        [*CLI, *args], capture_output=True, text=True, timeout=180, cwd=REPO, env=_clean_env()
+    )
+    text = " ".join((proc.stdout + proc.stderr).split())
+    assert proc.returncode == 2, text[-2000:]
+    assert (
+        text.startswith("error: ") and third.name in text and "16-bit" in text and "run failed" not in text
+    ), text
+
+
 def test_a_first_frame_with_no_depth_in_range_is_fused_as_nothing(cases_root: Path, tmp_path: Path) -> None:
     """Frame 0's depth all zero (a covered lens; depth in other units looks the same): Open3D's
     "No block is touched" ended the edge on it (exit 1, the error line Open3D's memory dump).
