@@ -86,9 +86,10 @@ class EdgeParams(BaseModel):
         le=1,
         description="send colour only within this fraction of the truncation distance of the surface",
     )
-    # TSDF on the wire in steps of this many int8 units (still int8): the error is at most
-    # step/2 of 1/127 of sdf_trunc_m (step 6 at 8 cm: 1.9 mm, 0.094 voxel, well under Kinect
-    # noise of ~1 cm at 2 m). 7-Scenes, 300 frames: 4.63 MB at step 4, 4.54 MB at 6 (the
+    # TSDF on the wire in steps of this many int8 units (still int8): the error against the
+    # float TSDF is at most (step+1)/2 of 1/127 of sdf_trunc_m, the int8 rounding's half unit
+    # included (step 6 at 8 cm: 2.2 mm, 0.11 voxel, well under Kinect noise of ~1 cm at 2 m).
+    # 7-Scenes, 300 frames: 4.63 MB at step 4, 4.54 MB at 6 (the
     # fragments fall to 0.985 % of raw RGB-D); the cloud mesh's F-score does not move.
     # 1 keeps every level.
     tsdf_step: int = Field(
@@ -159,8 +160,9 @@ class _OpenFragment:
 def step_tsdf(tsdf_q: np.ndarray, step: int) -> np.ndarray:
     """int8 TSDF rounded to multiples of ``step`` (±127, free space and far side, stay exact).
 
-    Error at most ``step / 2`` units of ``1/127`` (plus the clip at ±127, which only moves
-    values towards ±1 that were within ``step / 2`` of it).
+    Error at most ``step / 2`` units of ``1/127`` against the int8 value, so ``(step + 1) / 2``
+    against the float TSDF it was rounded from (plus the clip at ±127, which only moves values
+    towards ±1 that were within ``step / 2`` of it).
     """
     if step == 1:
         return tsdf_q
@@ -322,6 +324,12 @@ def check_fragment_room(params: EdgeParams, max_fragment_bytes: int) -> None:
     one. The message names the least ``max_payload_bytes`` that does."""
     r3 = params.fusion.block_resolution**3
     need_blocks = -(-MIN_FRAGMENT_VOXELS // r3)
+    if params.fusion.block_count < need_blocks:  # (a frame that needs more ended the edge)
+        raise ValueError(
+            f"edge.params.fusion.block_count {params.fusion.block_count} leaves a fragment room for "
+            f"fewer than {need_blocks} voxel blocks of {params.fusion.block_resolution}³, and one frame "
+            f"can need hundreds: set it to at least {need_blocks}"
+        )
     if _room_blocks(params, max_fragment_bytes) >= need_blocks:
         return
     # The least m with m * 99 // 100 - overhead >= the blocks' bytes: m >= ceil(100 K / 99).

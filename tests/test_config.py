@@ -117,6 +117,11 @@ def test_settings_whose_fragments_could_not_be_sent_are_refused_at_the_start() -
                 "edge": {"params": {"fusion": {"block_resolution": 8}}},
             }
         )
+    # A block budget set below that is refused too: it ended the edge on its first frame, with
+    # a traceback in its log (the edge review).
+    with pytest.raises(ValidationError, match="block_count 150 leaves a fragment room for fewer than 512"):
+        load_settings(overrides={"edge": {"params": {"fusion": {"block_count": 150}}}})
+    assert load_settings(overrides={"edge": {"params": {"fusion": {"block_count": 512}}}})
     # The fragment's decoded arrays must fit too: the budget is under both limits.
     huge = load_settings(overrides={"max_payload_bytes": 1 << 31})
     assert huge.fragment_bytes_limit() == huge.limits().max_decoded_bytes < 1 << 31
