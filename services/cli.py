@@ -289,7 +289,7 @@ def serve(
     zs = settings.zenoh.model_copy(update={"mode": "router"}) if role is Role.router else settings.zenoh
     try:
         zenoh_config(zs, ident, settings.site)
-    except ZenohConfigError as e:
+    except (ZenohConfigError, FileNotFoundError, ValueError) as e:  # (a TLS file missing, an ACL's roles)
         _fail(str(e))
     if role in (Role.edge, Role.cloud):
         import open3d as o3d

@@ -371,6 +371,10 @@ class SealingSection(_Section):
     def _exists(cls, v: Path | None) -> Path | None:
         if v is not None and not Path(v).is_file():
             raise ValueError(f"sealing key file {v} does not exist (make one: edgerecon seal-key --out FILE)")
+        if v is not None:
+            from proto.sealing import load_key
+
+            load_key(v)  # a key of the wrong length is one line now, not a node's traceback
         return v
 
     @model_validator(mode="after")

@@ -700,3 +700,32 @@ def test_a_run_that_fuses_nothing_fails_and_says_why(cases_root: Path, tmp_path:
     assert "no reconstruction: the mesh is empty" in text and "with no depth in range" in text, text[-2000:]
     assert "Read PLY failed" not in text
     assert ply_vertex_count(out / "mesh.ply") == 0
+
+
+@pytest.mark.parametrize(
+    ("settings", "role", "said"),
+    [
+        ({"sealing": {"enabled": True, "key_file": "{dir}/short.key"}}, "edge", "neither 64 hex digits"),
+        ({"zenoh": {"tls_certs_dir": "{dir}/no-certs"}}, "edge", "ca.pem: TLS file missing"),
+        ({"zenoh": {"tls_certs_dir": "{dir}/no-certs"}}, "router", "ca.pem: TLS file missing"),
+    ],
+)
+def test_a_node_with_unusable_key_files_says_so_in_one_line(
+    tmp_path: Path, settings: dict, role: str, said: str
+) -> None:
+    """A sealing key of the wrong length and missing TLS files ended `serve` in a traceback
+    (exit 1; the security review); now one line and exit 2, before anything opens."""
+    (tmp_path / "short.key").write_bytes(b"short")
+    (tmp_path / "no-certs").mkdir()
+    config = tmp_path / "c.json"
+    config.write_text(json.dumps(settings).replace("{dir}", str(tmp_path)))
+    proc = subprocess.run(
+        [*CLI, "serve", role, "--config", str(config)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+        env=_clean_env(),
+    )
+    text = " ".join((proc.stdout + proc.stderr).split())
+    assert proc.returncode == 2 and said in text and "Traceback" not in text, text[-2000:]
