@@ -31,6 +31,13 @@ UP_TIMEOUT_S = 600.0
 DOWN_TIMEOUT_S = 180.0
 
 
+def _unavailable(why: str) -> None:
+    """Skip where Docker cannot run; under CI=true (which always has it) that is a failure."""
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"{why} (CI=true: the compose bench must run)")
+    pytest.skip(why)
+
+
 @pytest.fixture(scope="session")
 def docker_engine(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
     """A Docker engine that answers, started here when none was running."""
@@ -39,7 +46,7 @@ def docker_engine(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
     if not engine_answers():
         log_path = tmp_path_factory.mktemp("dockerd") / "dockerd.log"
         if os.geteuid() != 0:
-            pytest.skip("no Docker engine can run here: none is running and dockerd needs root")
+            _unavailable("no Docker engine can run here: none is running and dockerd needs root")
         with open(log_path, "wb") as log:
             started = subprocess.Popen(
                 ["dockerd"], stdout=log, stderr=subprocess.STDOUT, start_new_session=True
@@ -51,7 +58,7 @@ def docker_engine(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
                 if started.poll() is None:
                     started.terminate()
                     started.wait(30)
-                pytest.skip(f"no Docker engine can run here: dockerd did not start:\n{tail(text, 8)}")
+                _unavailable(f"no Docker engine can run here: dockerd did not start:\n{tail(text, 8)}")
             time.sleep(1)
     try:
         yield

@@ -45,6 +45,48 @@ def _cloud(bench: Bench) -> dict[str, Any] | None:
     return st["stats"] if st else None
 
 
+def test_edge_restart_loses_no_acknowledged_fragment(bench: Bench) -> None:
+    """Stop edge1 mid-stream (a third of its frames done), start it again: the cloud's store
+    only grows, the restarted edge goes on after the last fragment the cloud stored (it asks,
+    docs/COMPOSE.md) instead of making its stream again, and it ends with nothing
+    unacknowledged. The first test of the bench: an edge streams its part in 11-20 s, and it
+    was done before every node was healthy (30-45 s), so this stopped a finished edge and
+    never a stream (the compose review)."""
+
+    def edge1_a_third_in() -> dict[str, Any] | None:
+        st = bench.status("edge1")
+        if st is None:
+            return None
+        s = st["stats"]
+        third = st["state"] == "running" and 3 * s["frames_done"] >= s["frames_total"]
+        return st if third or st["state"] in ("draining", "done", "error") else None
+
+    st = bench.wait_for("edge1 a third in", edge1_a_third_in, RUN_TIMEOUT_S, poll_s=0.2)
+    print(f"stopping edge1 in state {st['state']} at frame {st['stats']['frames_done']}")
+    assert st["state"] == "running" and st["stats"]["frames_done"] < st["stats"]["frames_total"], (
+        f"edge1 was {st['state']} at frame {st['stats']['frames_done']} before it could be stopped mid-stream"
+    )
+    bench.compose("stop", "edge1", timeout_s=120)
+    before = bench.wait_for("cloud status", lambda: _cloud(bench), 60)
+    bench.compose("start", "edge1", timeout_s=120)
+
+    def edge1_done_again() -> dict[str, Any] | None:
+        st = bench.status("edge1")
+        if st is None:
+            return None
+        assert st["state"] != "error", f"edge1 after restart: {st['state']} {st['stats']}"
+        done = st["state"] == "done" and st["stats"]["fragments_unacked"] == 0
+        return st if done else None
+
+    again = bench.wait_for("edge1 done after restart", edge1_done_again, RUN_TIMEOUT_S)
+    after = bench.wait_for("cloud status", lambda: _cloud(bench), 60)
+    assert after["fragments_stored"] >= before["fragments_stored"], (before, after)
+    print(f"edge1 restarted: {again['stats']['frames_resumed']} frames already stored, skipped")
+    if before["edges"].get("edge1", {}).get("fragments"):
+        # The cloud held some of edge1's fragments: the edge resumed after them.
+        assert again["stats"]["frames_resumed"] > 0, (before["edges"]["edge1"], again["stats"])
+
+
 def test_every_node_healthy_with_its_own_settings(bench: Bench) -> None:
     bench.wait_for(
         "all healthy",
@@ -169,42 +211,6 @@ def test_an_edges_uplink_shaped_with_tc_holds_its_transfers_to_the_rate(bench: B
         assert clear_uplink(edge0)
     assert conditions(edge0)["uplink"] is None
     assert _send_rate_bps(bench, "edge0", "router-edge", 2_000_000) > 5 * 8e6
-
-
-def test_edge_restart_loses_no_acknowledged_fragment(bench: Bench) -> None:
-    """Stop edge1 mid-stream (a third of its frames done), start it again: the cloud's store
-    only grows, the restarted edge goes on after the last fragment the cloud stored (it asks,
-    docs/COMPOSE.md) instead of making its stream again, and it ends with nothing
-    unacknowledged."""
-
-    def edge1_a_third_in() -> dict[str, Any] | None:
-        st = bench.status("edge1")
-        if st is None:
-            return None
-        s = st["stats"]
-        return st if st["state"] != "running" or 3 * s["frames_done"] >= s["frames_total"] else None
-
-    st = bench.wait_for("edge1 a third in", edge1_a_third_in, RUN_TIMEOUT_S, poll_s=0.5)
-    print(f"stopping edge1 in state {st['state']} at frame {st['stats']['frames_done']}")
-    bench.compose("stop", "edge1", timeout_s=120)
-    before = bench.wait_for("cloud status", lambda: _cloud(bench), 60)
-    bench.compose("start", "edge1", timeout_s=120)
-
-    def edge1_done_again() -> dict[str, Any] | None:
-        st = bench.status("edge1")
-        if st is None:
-            return None
-        assert st["state"] != "error", f"edge1 after restart: {st['state']} {st['stats']}"
-        done = st["state"] == "done" and st["stats"]["fragments_unacked"] == 0
-        return st if done else None
-
-    again = bench.wait_for("edge1 done after restart", edge1_done_again, RUN_TIMEOUT_S)
-    after = bench.wait_for("cloud status", lambda: _cloud(bench), 60)
-    assert after["fragments_stored"] >= before["fragments_stored"], (before, after)
-    print(f"edge1 restarted: {again['stats']['frames_resumed']} frames already stored, skipped")
-    if before["edges"].get("edge1", {}).get("fragments"):
-        # The cloud held some of edge1's fragments: the edge resumed after them.
-        assert again["stats"]["frames_resumed"] > 0, (before["edges"]["edge1"], again["stats"])
 
 
 def _finished(bench: Bench) -> dict[str, Any] | None:
