@@ -4,9 +4,10 @@ TLS protects each Zenoh link, but the router (and anything that stores or relays
 plain payloads. Sealing encrypts and authenticates a payload from the edge that made it to the
 cloud that opens it, with one key that every node of the site holds (a peer must open what it
 fuses): it proves that a node of the site sealed it, not which one. Which node may put under
-which key is the access control's job (TLS identities; ``services/security.py``). It is pure byte-in, byte-out code (no
-Zenoh), applied around ``proto.encode``/``proto.decode``: ``seal(encode(msg), key, aad)`` on the
-way out, ``decode(open_sealed(payload, key, aad), T)`` on the way in.
+which key is the access control's job (TLS identities; ``services/security.py``). It is pure
+byte-in, byte-out code (no Zenoh), applied around ``proto.encode``/``proto.decode``:
+``seal(encode(msg), key, aad)`` on the way out, ``decode(open_sealed(payload, key, aad), T)`` on
+the way in.
 
 Envelope, version 1 (all integers big-endian; 39 bytes of overhead)::
 

@@ -144,6 +144,9 @@ def _profiles_dir() -> Traversable:
     return resources.files(__package__ or "scheduler") / "profiles"
 
 
+MAX_PROFILE_BYTES = 64 * 1024  # a profile is a few hundred bytes
+
+
 def list_profiles() -> list[str]:
     """Names of the shipped profiles (the TOML file stems), sorted."""
     return sorted(
@@ -167,8 +170,12 @@ def load_profile(name_or_path: str | os.PathLike[str]) -> DeviceProfile:
     """
     if _looks_like_path(name_or_path):
         path = Path(name_or_path)
+        if path.suffix != ".toml":
+            raise ProfileError(f"profile file {str(path)!r} must be a .toml file")
         if not path.is_file():
             raise ProfileError(f"profile file {str(path)!r} does not exist")
+        if path.stat().st_size > MAX_PROFILE_BYTES:  # (a name in a remote node's telemetry)
+            raise ProfileError(f"profile file {str(path)!r} is over {MAX_PROFILE_BYTES} bytes")
         source = str(path)
         text = path.read_text(encoding="utf-8")
     else:

@@ -62,6 +62,7 @@ MAX_FRAME_S = 3600.0
 # a node still reporting after it is alive (its token's return went unheard), as is one whose
 # token comes back.
 LOST_QUIET_S = 3.0
+MAX_BAD_PROFILES = 64  # profile names that did not load, kept to be named once each
 
 
 def _rate(value: float | None, default: float | None) -> float | None:
@@ -148,6 +149,8 @@ class SchedulerNode(Node):
         try:
             self._profiles[name] = load_profile(name)
         except (ProfileError, OSError, ValueError) as e:  # (a file unreadable, or not text)
+            if len(self._bad_profiles) >= MAX_BAD_PROFILES:
+                return None  # (named in telemetry: a node sending new names each time is not kept)
             self._bad_profiles[name] = str(e)
             self.log.warning(
                 "%s's device profile %r does not load here: %s (it is not scheduled; a profile file "

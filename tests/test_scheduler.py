@@ -1749,3 +1749,23 @@ def test_a_node_speaks_only_for_itself() -> None:
     assert node.stats()["telemetry_rejected"] == 4
     node._on_telemetry(_TelSample(_edge_telemetry(node_id="cloud", role="cloud", profile="cloud-gpu-server")))
     assert "cloud" in node.policy.targets
+
+
+def test_a_profile_named_in_telemetry_is_read_only_as_a_small_toml_file(tmp_path: Path) -> None:
+    """A node's telemetry names its profile, and a path there was read on the scheduler's host:
+    any file (``/etc/passwd``, the security review), of any size, each new name kept."""
+    from scheduler.profiles import MAX_PROFILE_BYTES, ProfileError, load_profile
+    from services.config import Settings
+    from services.scheduler_service import MAX_BAD_PROFILES, SchedulerNode
+
+    with pytest.raises(ProfileError, match=r"must be a \.toml file"):
+        load_profile("/etc/passwd")
+    big = tmp_path / "big.toml"
+    big.write_bytes(b"#" * (MAX_PROFILE_BYTES + 1))
+    with pytest.raises(ProfileError, match="is over"):
+        load_profile(str(big))
+    node = SchedulerNode(Settings())
+    for i in range(MAX_BAD_PROFILES + 10):
+        node._on_telemetry(_TelSample(_edge_telemetry(node_id=f"e{i}", profile=f"/nowhere/{i}.toml")))
+    assert len(node.stats()["profiles_not_loaded"]) == MAX_BAD_PROFILES
+    assert not node.policy.edges
