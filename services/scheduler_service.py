@@ -63,6 +63,7 @@ MAX_FRAME_S = 3600.0
 # token comes back.
 LOST_QUIET_S = 3.0
 MAX_BAD_PROFILES = 64  # profile names that did not load, kept to be named once each
+FIXED_PEER_WARN_S = 10.0  # a fixed placement's peer unheard this long is named in the log
 
 
 def _rate(value: float | None, default: float | None) -> float | None:
@@ -111,6 +112,8 @@ class SchedulerNode(Node):
         self.limits = settings.limits()
         self._profiles: dict[str, DeviceProfile] = {}
         self._bad_profiles: dict[str, str] = {}  # profile names that did not load, and why
+        self._fixed_peer_unheard_since: float | None = None  # (see _publish_fixed)
+        self._fixed_peer_warned = False
         self._lost: dict[str, float] = {}  # nodes whose token went, and when (LOST_QUIET_S)
         self.telemetry_after_lost = 0
         self._unpriced_warned: dict[str, str] = {}
@@ -486,6 +489,19 @@ class SchedulerNode(Node):
         for prefix in ("peer:", "cloud-via:"):
             if placement.startswith(prefix):
                 peer = placement[len(prefix) :]
+        if peer is not None and peer not in heard and edges:
+            # A misspelt or absent peer left every edge local without a word.
+            first = self._fixed_peer_unheard_since = self._fixed_peer_unheard_since or now
+            if now - first >= FIXED_PEER_WARN_S and not self._fixed_peer_warned:
+                self._fixed_peer_warned = True
+                self.log.warning(
+                    "scheduler.fixed_placement %s: no telemetry from %s for %.0f s (heard: %s); "
+                    "every edge fuses locally until it reports",
+                    placement,
+                    peer,
+                    now - first,
+                    ", ".join(sorted(heard)) or "none",
+                )
         for eid in edges:
             effective = placement
             if peer is not None and (peer == eid or peer not in heard):

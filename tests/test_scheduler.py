@@ -1769,3 +1769,27 @@ def test_a_profile_named_in_telemetry_is_read_only_as_a_small_toml_file(tmp_path
         node._on_telemetry(_TelSample(_edge_telemetry(node_id=f"e{i}", profile=f"/nowhere/{i}.toml")))
     assert len(node.stats()["profiles_not_loaded"]) == MAX_BAD_PROFILES
     assert not node.policy.edges
+
+
+def test_a_fixed_placement_naming_a_peer_that_never_reports_is_named_once(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """``FIXED_PLACEMENT=peer:edge9`` with no edge9 (misspelt) left every edge local, and the
+    scheduler said nothing (the compose review)."""
+    import logging
+
+    from services.config import Settings
+    from services.scheduler_service import FIXED_PEER_WARN_S, SchedulerNode
+    from tests.test_offload import FakeBus, FakeSession
+
+    s = Settings()
+    s.scheduler.fixed_placement = "peer:edge9"
+    node = SchedulerNode(s)
+    node.session = FakeSession(FakeBus())  # type: ignore[assignment]
+    node._on_telemetry(_TelSample(_edge_telemetry(node_id="edge0", frames_left=9)))
+    with caplog.at_level(logging.WARNING):
+        for t in (0.0, 1.0, FIXED_PEER_WARN_S + 0.5, FIXED_PEER_WARN_S + 5):
+            node._publish_fixed("peer:edge9", 1000.0 + t)
+    said = [r.getMessage() for r in caplog.records if "no telemetry from edge9" in r.getMessage()]
+    assert len(said) == 1 and "heard: edge0" in said[0], said
+    assert node._last_sent["edge0"][0] == "local"
