@@ -51,6 +51,9 @@ def _read_mesh(path: Path) -> o3d.geometry.TriangleMesh:
     return mesh
 
 
+SCALE_WARN = 0.2  # a similarity fit of the path this far from 1 is named (accuracy.scale_warning)
+
+
 def evaluate(
     dataset: Path,
     run_dir: Path,
@@ -76,6 +79,17 @@ def evaluate(
     # The mesh is scored in the ground truth's frame (by the poses where the path is too short
     # to pin the rotation of the ATE's position fit).
     T_gt_est, out["surface_alignment"] = surface_alignment(ts_est, T_est, ts_gt, T_gt)
+    if out["surface_alignment"] == "positions":
+        # A path the right shape but the wrong size: depth in other units than the dataset's
+        # depth_scale says (mm read as 1/5000 m tracks a path 0.28x the ground truth's, and
+        # nothing else shows it: every depth is still in range).
+        scale = ate(ts_est, T_est, ts_gt, T_gt, with_scale=True).scale
+        out["trajectory_scale"] = scale
+        if abs(scale - 1.0) > SCALE_WARN:
+            out["scale_warning"] = (
+                f"the tracked path is {1 / scale:.2f}x the ground truth's size: is the dataset's "
+                "depth_scale (raw depth units per metre) right?"
+            )
     mesh = _read_mesh(mesh_path)
     gt_mesh = dataset / "gt_mesh.ply"
     if gt_mesh.exists():

@@ -706,7 +706,10 @@ def evaluate_run(dataset: str, run_dir: Path, console: Console) -> dict[str, Any
     from services.evaluate import evaluate
 
     try:
-        return evaluate(Path(recording_of(dataset)), run_dir)
+        accuracy = evaluate(Path(recording_of(dataset)), run_dir)
+        if accuracy.get("scale_warning"):
+            console.print(f"[yellow]{accuracy['scale_warning']}[/yellow]")
+        return accuracy
     except (FileNotFoundError, ValueError) as e:
         # A degenerate trajectory (a few frames, all collinear) cannot be aligned: the run itself
         # succeeded, so report.json is still written, without accuracy figures.

@@ -508,3 +508,39 @@ def test_a_short_path_is_aligned_to_the_ground_truth_by_its_poses() -> None:
     np.testing.assert_allclose(
         pose_alignment(T_est[:1], T_gt[:1]), T_gt[0] @ np.linalg.inv(T_est[0]), atol=1e-12
     )
+
+
+@pytest.mark.parametrize("size", [1.0, 0.28])
+def test_a_path_of_the_wrong_size_is_named(tmp_path: Path, size: float) -> None:
+    """Depth in millimetres read as 1/5000 m keeps every depth in range: the path (and the
+    mesh) come out 0.28x the ground truth's, with no word anywhere (the edge review). The
+    evaluation fits a similarity too and names a scale this far from 1."""
+    from evaluation.trajectory import write_tum_trajectory
+    from services.evaluate import evaluate
+
+    n = 60
+    ts = np.arange(n) / 30.0
+    T_gt = np.tile(np.eye(4), (n, 1, 1))
+    for i in range(n):
+        a = 2 * math.pi * i / n
+        T_gt[i, :3, :3] = Rotation.from_euler("y", a).as_matrix()
+        T_gt[i, :3, 3] = [1.5 * math.sin(a), 0.1 * math.cos(3 * a), 1.5 * math.cos(a)]
+    data, run = tmp_path / "data", tmp_path / "run"
+    data.mkdir()
+    run.mkdir()
+    write_tum_trajectory(data / "groundtruth.txt", ts, T_gt)
+    T_est = T_gt.copy()
+    T_est[:, :3, 3] *= size
+    write_tum_trajectory(run / "trajectory.txt", ts, T_est)
+    sphere = o3d.geometry.TriangleMesh.create_sphere(0.5)
+    o3d.io.write_triangle_mesh(str(data / "gt_mesh.ply"), sphere)
+    o3d.io.write_triangle_mesh(str(run / "mesh.ply"), sphere.scale(size, center=(0, 0, 0)))
+    out = evaluate(data, run, n_samples=5000)
+    assert out["surface_alignment"] == "positions"
+    assert out["trajectory_scale"] == pytest.approx(1 / size, rel=1e-6)
+    if size == 1.0:
+        assert "scale_warning" not in out
+    else:
+        assert (
+            "0.28x the ground truth's size" in out["scale_warning"] and "depth_scale" in out["scale_warning"]
+        )
