@@ -107,6 +107,13 @@ def _one_frame(d: Path) -> None:
     (d / "associations.txt").write_text(lines[0] + "\n")
 
 
+def _swap_two_frames(d: Path) -> None:
+    lines = (d / "associations.txt").read_text().splitlines()
+    rows = [i for i, ln in enumerate(lines) if ln.strip() and not ln.startswith("#")]
+    lines[rows[1]], lines[rows[2]] = lines[rows[2]], lines[rows[1]]
+    (d / "associations.txt").write_text("\n".join(lines) + "\n")
+
+
 def _configured(text: str, problem: str, file: str | None = None) -> Case:
     """``edgerecon run`` of the good folder with ``--config c.json`` holding ``text``."""
     return Case(
@@ -182,6 +189,11 @@ CASES: dict[str, Case] = {
         lambda d: (d / "associations.txt").write_text("# timestamp rgb timestamp depth\n"),
         "associations.txt",
         r"empty sequence: no frames listed",
+    ),
+    # Taken in the order listed: accepted silently, the trajectory's time then went backwards
+    # (and replay: refused it only after every service had started, naming no file).
+    "timestamps_out_of_order": Case(
+        _swap_two_frames, "associations.txt", r"line \d+: timestamp .* is before the previous line's"
     ),
     "bad_config_value": Case(
         lambda d: (d / "config.json").write_text('{"site": "a/b"}'),

@@ -402,6 +402,12 @@ class TumFolderSource(FrameSource):
             for lineno, row in _read_table(assoc, min_cols=4):
                 t = _float(row[0], assoc, lineno, "timestamp")
                 _float(row[2], assoc, lineno, "timestamp")
+                if out and t < out[-1][0]:  # (frames are taken in the order listed)
+                    raise SourceError(
+                        f"line {lineno}: timestamp {row[0]} is before the previous line's "
+                        f"({out[-1][0]:.6f}): frames must be listed in time order",
+                        assoc,
+                    )
                 out.append((t, row[1], row[3]))
             if not out:
                 raise SourceError("empty sequence: no frames listed", assoc)
