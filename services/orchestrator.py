@@ -130,6 +130,20 @@ class _Proc:
     log_path: Path
 
 
+def own_certs(certs_dir: Path, node: str) -> Path:
+    """``certs_dir/nodes/<node>/``: a copy of ``ca.pem`` and ``node``'s own certificate and key
+    only (no other node's key, nor the CA's)."""
+    from services.certs import node_paths
+
+    dest = certs_dir / "nodes" / node
+    dest.mkdir(parents=True, exist_ok=True)
+    for src in (certs_dir / "ca.pem", *node_paths(certs_dir, node)):
+        shutil.copy2(src, dest / src.name)
+        if src.suffix == ".key":
+            os.chmod(dest / src.name, 0o600)
+    return dest.resolve()
+
+
 class LocalCluster:
     """The processes of one run, started and stopped together."""
 
@@ -142,6 +156,12 @@ class LocalCluster:
 
     def start(self, role: str, node_id: str, settings: Settings) -> _Proc:
         cfg = self.work_dir / "configs" / f"{node_id}.json"
+        certs = settings.zenoh.tls_certs_dir
+        if certs is not None and (certs / "ca.key").exists():
+            # The run's certificate folder holds every node's key and the CA's: a node that
+            # could read another's key could be that node. Each gets ca.pem and its own pair.
+            settings = settings.model_copy(deep=True)
+            settings.zenoh.tls_certs_dir = own_certs(certs, "router" if role == "router" else node_id)
         write_settings(settings, cfg)
         log_path = self.work_dir / "logs" / f"{node_id}.log"
         # The settings reach the node in its config file only; EDGERECON_NUMBA is not a setting.

@@ -481,3 +481,31 @@ def test_templates_are_current_and_parse(tmp_path: Path) -> None:
         ]
         == "/c/edge0.pem"
     )
+
+
+@pytest.mark.integration
+def test_a_tls_run_gives_each_node_only_its_own_key(tmp_path: Path) -> None:
+    """``run --tls`` made one folder with every node's key and the CA's and gave it to every
+    node: an edge that read ``cloud.key`` could be the cloud, and ``ca.key`` mints any name (the
+    security review). Each node now gets ``ca.pem`` and its own pair only; the run still works."""
+    from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
+    from edge_node.sources.tum import write_tum_folder
+    from services.config import Settings
+    from services.orchestrator import free_port, run_local
+
+    src = SyntheticSource(SyntheticConfig.from_preset("room", frames=30, width=160, height=120, laps=0.3))
+    write_tum_folder(tmp_path / "scene", src, fps_hz=src.fps_hz)
+    settings = Settings()
+    settings.run.quiet = True
+    settings.run.tls = True
+    settings.run.port = free_port()
+    report = run_local(settings, str(tmp_path / "scene"), tmp_path / "out", n_edges=2)
+    assert report["cloud"]["fragments_fused"] >= 2
+    configs = sorted((tmp_path / "out" / "run" / "configs").glob("*.json"))
+    assert {c.stem for c in configs} == {"router", "scheduler", "cloud", "edge0", "edge1"}
+    for c in configs:
+        folder = Path(json.loads(c.read_text())["zenoh"]["tls_certs_dir"])
+        assert sorted(p.name for p in folder.iterdir()) == sorted(
+            ["ca.pem", f"{c.stem}.pem", f"{c.stem}.key"]
+        )
+        assert stat.S_IMODE((folder / f"{c.stem}.key").stat().st_mode) == 0o600
