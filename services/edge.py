@@ -1535,13 +1535,17 @@ class EdgeNode(Node):
             self.state = "error"
         else:
             self.state = "done"
+            stopped = self.stop.is_set()  # (SIGTERM mid-stream: no more frames, no peers served)
             self.log.info(
-                "done: %d frames (%d dropped), %d fragments, %d bytes sent; still serving peers "
-                "until stopped (SIGTERM or Ctrl-C)",
+                "%s: %d frames (%d dropped), %d fragments, %d bytes sent; %s",
+                "stopped" if stopped else "done",
                 self.frames_done,
                 self.frames_dropped,
                 self.pipeline.stats.fragments,
                 self.bytes_sent,
+                "every fragment made is stored"
+                if stopped
+                else "still serving peers until stopped (SIGTERM or Ctrl-C)",
             )
         self._telemetry()
         while not self.stop.is_set():  # still a peer for edges that offload here
