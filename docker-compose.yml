@@ -14,10 +14,12 @@
 
 x-edgerecon: &edgerecon
   image: ${EDGERECON_IMAGE:-edgerecon:local}
+  # Build with deploy/build.sh (base image, wheelhouse, wheel, then this): its base is the
+  # debootstrap image it makes, so no registry is needed; BASE_IMAGE=python:3.11-slim where one is.
   build:
     context: ./deploy
     args:
-      BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
+      BASE_IMAGE: ${BASE_IMAGE:-edgerecon-base:bookworm}
   restart: on-failure
   stop_grace_period: 20s
   init: false # the service is PID 1: SIGTERM reaches it and the healthcheck reads its flags
