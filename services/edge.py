@@ -351,6 +351,7 @@ class EdgeNode(Node):
         # Acks and offload answers refused: on a key not naming this edge, or from a peer this
         # edge does not offload to (see _on_peer_done).
         self.answers_refused = 0
+        self._peers_offloaded_to: set[str] = set()  # (their late answers are not refusals)
         # Frames the cloud or a peer could not track, from its answers to this edge's sessions.
         self.frames_lost_remote = 0
         self.raw_rgbd_bytes = 0
@@ -545,6 +546,10 @@ class EdgeNode(Node):
                 raise ProtoError(f"it answers for {msg.edge_id}")
             with self._lock:
                 current = parse_peer(self.mode)
+            if peer_id != current and peer_id in self._peers_offloaded_to:
+                # A late answer of a session that ended (a re-sent end draws a second close).
+                self.log.debug("late answer of %s's ended session on %s: not used", peer_id, key)
+                return
             if peer_id != current:
                 raise ProtoError(f"this edge offloads to {current or 'no peer'} now")
         except ProtoError as e:
@@ -941,6 +946,9 @@ class EdgeNode(Node):
             self._target_lost.clear()
             self._relay_lost.clear()
             self.mode = target
+            peer = parse_peer(target)
+            if peer is not None:
+                self._peers_offloaded_to.add(peer)
         if self._target_node(target) in self._targets_down:
             self._target_lost.set()
         if parse_via(target) in self._targets_down:

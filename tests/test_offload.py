@@ -927,13 +927,19 @@ def test_only_the_peer_offloaded_to_answers_on_its_done_key(small_scene: Path, t
     assert edge._durable is None and not edge._progress and not edge._done.is_set() and len(edge.replay) == 4
     assert edge.answers_refused == 8
 
-    edge.mode = "peer:edge1"  # (as _start_offload("peer:edge1") leaves it)
+    edge.mode = "local"
+    edge._start_offload("peer:edge1")
+    progress = progress.model_copy(update={"session": edge.offload_session})
+    done = done.model_copy(update={"session": edge.offload_session})
     put(keys.peer_done("edge9", edge.node_id), progress)
     assert not edge._progress
     put(keys.peer_done("edge1", edge.node_id), progress)  # the session's own peer is heard
     assert list(edge._progress) == [3]  # (durable once the cloud has stored the peer's fragment 3)
     put(keys.peer_done("edge1", edge.node_id), done)
     assert edge._done.is_set() and edge._done_msg == done
+    assert edge.answers_refused == 9
+    edge.mode = "local"  # the session over: the peer's second close (a re-sent end's) is no refusal
+    put(keys.peer_done("edge1", edge.node_id), done)
     assert edge.answers_refused == 9
     _ack(edge, 0)  # the cloud's own ack still counts
     assert edge.outbox.seqs() == [1, 2] and 0 in edge.acked
