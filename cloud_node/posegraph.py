@@ -35,7 +35,7 @@ edge in its own).
 from __future__ import annotations
 
 import time
-from collections.abc import Hashable, Iterable
+from collections.abc import Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -236,9 +236,9 @@ def information_in_frame(information: np.ndarray, T_w_a: np.ndarray) -> np.ndarr
     """An Open3D-convention information matrix about frame w's origin, re-expressed about frame a.
 
     ``Adᵀ Ω Ad`` with ``Ad = [[R, 0], [[t]× R, R]]`` of ``T_w_a`` in the (ω, t) order: a twist in
-    a is ``Ad`` times the twist in w. A constraint from node a needs its information in a's frame
-    (what ``information_from_points`` gives for points in a), but a registration against the
-    world map measures it about the world origin.
+    w is ``Ad`` times the same motion's twist in a. A constraint from node a needs its
+    information in a's frame (what ``information_from_points`` gives for points in a), but a
+    registration against the world map measures it about the world origin.
     """
     T = _as_rigid(T_w_a, "T_w_a")
     info = _check_information(information, "information")
@@ -450,8 +450,8 @@ class PoseGraph:
                 bridges.setdefault((cb, ca), []).append((lid, np.linalg.inv(T_ca_cb), poses[ia][:3, 3]))
         support: list[tuple[int, int, int, np.ndarray]] = []
         for (ca, cb), props in bridges.items():
-            best: list[int] = []
             best_T = np.eye(4)
+            best_key = (0, 0)
             for _, T, _ in props:
                 # Two proposals agree when they put the loops' nodes at nearly the same place
                 # and turn them alike (independent of where the chain's origin lies).
@@ -462,11 +462,13 @@ class PoseGraph:
                     <= p.bridge_agree_m
                     and _angle_deg(T2[:3, :3] @ T[:3, :3].T) <= p.bridge_agree_deg
                 ]
-                if len(agree) > len(best):
-                    best, best_T = agree, T
-            # Loops agree as independent evidence only between different pairs of nodes: the
-            # same loop twice (or two measurements of one pair) is one vote.
-            votes = len({frozenset((self.loops[lid2].key_a, self.loops[lid2].key_b)) for lid2 in best})
+                # Loops agree as independent evidence only between different pairs of nodes: the
+                # same loop twice (or two measurements of one pair) is one vote. The set with the
+                # most votes wins (copies of one wrong loop must not outrank distinct good ones).
+                key = (_votes(self.loops, agree), len(agree))
+                if key > best_key:
+                    best_T, best_key = T, key
+            votes = best_key[0]
             if votes >= p.min_bridge_loops:
                 support.append((votes, ca, cb, best_T))
             else:
@@ -543,6 +545,11 @@ class PoseGraph:
 
 
 # ---------------------------------------------------------------------------------- internals
+def _votes(loops: Mapping[int, PoseGraphEdge], ids: Sequence[int]) -> int:
+    """Distinct node pairs among the loops ``ids``."""
+    return len({frozenset((loops[i].key_a, loops[i].key_b)) for i in ids})
+
+
 def _angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 

@@ -2,8 +2,9 @@
 #
 # Built offline from the build context deploy/ (see deploy/build.sh): wheelhouse/ holds every
 # dependency's wheel (deploy/wheelhouse.sh), dist/ the project's own wheel, so pip never touches
-# the network. BASE_IMAGE defaults to the official Python image; where no registry can be
-# reached, deploy/base-image.sh builds edgerecon-base:bookworm from Debian packages instead.
+# the network. docker-compose.yml and deploy/build.sh pass BASE_IMAGE=edgerecon-base:bookworm,
+# which deploy/base-image.sh builds from Debian packages (no registry needed); a bare
+# `docker build` defaults to the official Python image, which needs a registry.
 ARG BASE_IMAGE=python:3.11-slim
 
 # ---- deps: a virtualenv with the wheelhouse installed (wheels stay out of the final image)

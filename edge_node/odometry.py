@@ -290,7 +290,9 @@ class FrameToFrameTracker:
         self, color: np.ndarray, depth_m: np.ndarray, T_world_cam: np.ndarray, index: int | None = None
     ) -> None:
         """Continue a track from this frame (source index ``index``, if known) at this pose
-        (after another node tracked meanwhile)."""
+        (after another node tracked meanwhile). A frame with no usable depth cannot be the
+        reference: the next frame with depth starts the track at this pose (the motion between
+        the two is not tracked)."""
         color, depth_m = self._prepare(color, depth_m)
         if self._usable_depth(depth_m):
             ref = _Keyframe(

@@ -192,4 +192,10 @@ def load_profile(name_or_path: str | os.PathLike[str]) -> DeviceProfile:
     try:
         return DeviceProfile.model_validate(data)
     except ValidationError as exc:
-        raise ProfileError(f"device profile {source!r} is invalid: {exc}") from exc
+        # Where and what, not the values: a path may come from a remote node's telemetry, and
+        # the message is logged and published in the scheduler's status.
+        what = "; ".join(
+            f"{'.'.join(map(str, e['loc'])) or '(top level)'}: {e['msg']}"
+            for e in exc.errors(include_input=False, include_url=False)[:5]
+        )
+        raise ProfileError(f"device profile {source!r} is invalid: {what}") from exc

@@ -1023,7 +1023,10 @@ class EdgeNode(Node):
                 why = f"kept none of the {end.frames_sent} frames of offload session {end.session}"
             self._fall_back(f"{self.mode} {why}")
             return
-        self.frames_lost_remote += done.frames_lost  # (tracking lost on the target)
+        # Tracking lost on the target: its count includes the packets it never took in (and, for
+        # a failed session, those after its last progress), which this edge processes again.
+        taken = done.packets_processed if done.packets_processed is not None else end.frames_sent
+        self.frames_lost_remote += max(0, done.frames_lost - max(0, end.frames_sent - taken))
         # Never behind our own count: a target that lost the session must not reuse numbers.
         next_seq = max(done.next_fragment_seq, self.pipeline.next_seq)
         T = done.T_edge_cam_last if done.T_edge_cam_last is not None else self.pipeline.T_edge_cam_last

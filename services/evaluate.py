@@ -8,7 +8,6 @@ alignment (the cloud's world frame is its anchor edge's first camera, not the da
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 from typing import Any
 
@@ -42,12 +41,12 @@ def _read_mesh(path: Path) -> o3d.geometry.TriangleMesh:
         head = fh.read(4096)
     if not head.startswith(b"ply"):
         raise ValueError(f"{path}: not a PLY file (it does not start with 'ply')")
-    declared = re.search(rb"element vertex (\d+)", head)
-    if ply_vertex_count(path) == 0:
+    declared = ply_vertex_count(path)
+    if declared == 0:
         return o3d.geometry.TriangleMesh()  # (Open3D's reader warns on the console about it)
     mesh = o3d.io.read_triangle_mesh(str(path))
-    if declared and int(declared.group(1)) > 0 and not mesh.has_vertices():
-        raise ValueError(f"{path}: unreadable PLY (the header declares {int(declared.group(1))} vertices)")
+    if declared and not mesh.has_vertices():
+        raise ValueError(f"{path}: unreadable PLY (the header declares {declared} vertices)")
     return mesh
 
 

@@ -150,18 +150,19 @@ class LocalCluster:
     def __init__(self, settings: Settings, work_dir: Path) -> None:
         self.settings = settings
         self.work_dir = work_dir
+        self.node_certs: Path | None = None  # run --tls: <certs>/nodes/<node>/ (see own_certs)
         self.procs: list[_Proc] = []
         (work_dir / "logs").mkdir(parents=True, exist_ok=True)
         (work_dir / "configs").mkdir(parents=True, exist_ok=True)
 
     def start(self, role: str, node_id: str, settings: Settings) -> _Proc:
         cfg = self.work_dir / "configs" / f"{node_id}.json"
-        certs = settings.zenoh.tls_certs_dir
-        if certs is not None and (certs / "ca.key").exists():
-            # The run's certificate folder holds every node's key and the CA's: a node that
-            # could read another's key could be that node. Each gets ca.pem and its own pair.
+        if self.node_certs is not None and settings.zenoh.tls_certs_dir is not None:
+            # (run --tls) each node points at its own folder: ca.pem and its own pair only
             settings = settings.model_copy(deep=True)
-            settings.zenoh.tls_certs_dir = own_certs(certs, "router" if role == "router" else node_id)
+            settings.zenoh.tls_certs_dir = (
+                self.node_certs / ("router" if role == "router" else node_id)
+            ).resolve()
         write_settings(settings, cfg)
         log_path = self.work_dir / "logs" / f"{node_id}.log"
         # The settings reach the node in its config file only; EDGERECON_NUMBA is not a setting.
@@ -451,7 +452,17 @@ def run_local(
         from services.certs import make_certs
 
         certs = work / "certs"
-        make_certs(certs, ["router", base.scheduler.id, base.cloud.id, "operator", *edge_ids], days=2)
+        nodes = ["router", base.scheduler.id, base.cloud.id, *edge_ids]
+        make_certs(certs, [*nodes, "operator"], days=2)
+        # Each node gets a folder with ca.pem and its own pair; then the CA's key and the nodes'
+        # keys leave the shared folder, which keeps only what this operator needs. (On one host
+        # under one user that is tidiness, not isolation; in containers, mount one node's folder.)
+        for n in nodes:
+            own_certs(certs, n)
+        for k in certs.glob("*.key"):
+            if k.name != "operator.key":
+                k.unlink()
+        cluster.node_certs = certs / "nodes"
         base.zenoh.tls_certs_dir = certs.resolve()
     # What the nodes run with (sealing and TLS included), beside the results.
     resolved = base.model_copy(deep=True)
@@ -616,6 +627,7 @@ def build_report(
                 "cache_accesses",
                 "cache_hit_ratio",
                 "frames_lost",
+                "frames_lost_remote",
                 "frames_no_depth",
                 "frames_recovered",
                 "keyframes",
@@ -625,6 +637,7 @@ def build_report(
                 "placement",
                 "frames_offloaded",
                 "offload_fallbacks",
+                "answers_refused",
                 "frames_replayed",
                 "placement_switches",
                 "decisions_received",

@@ -112,6 +112,7 @@ class SchedulerNode(Node):
         self.limits = settings.limits()
         self._profiles: dict[str, DeviceProfile] = {}
         self._bad_profiles: dict[str, str] = {}  # profile names that did not load, and why
+        self._refusals_logged: set[tuple[str, str]] = set()  # (see _on_telemetry)
         self._fixed_peer_unheard_since: float | None = None  # (see _publish_fixed)
         self._fixed_peer_warned = False
         self._lost: dict[str, float] = {}  # nodes whose token went, and when (LOST_QUIET_S)
@@ -211,7 +212,10 @@ class SchedulerNode(Node):
                 )
         except ProtoError as e:
             self.telemetry_rejected += 1
-            self.log.warning("refused telemetry on %s: %s", key, e)
+            said = (key, str(e).split(":", 1)[0])  # (once per key and kind: it comes every second)
+            if said not in self._refusals_logged and len(self._refusals_logged) < MAX_BAD_PROFILES:
+                self._refusals_logged.add(said)
+                self.log.warning("refused telemetry on %s: %s", key, e)
             return
         self.telemetry_received += 1
         prof = self._profile(tel.profile, tel.node_id)
@@ -489,16 +493,20 @@ class SchedulerNode(Node):
         for prefix in ("peer:", "cloud-via:"):
             if placement.startswith(prefix):
                 peer = placement[len(prefix) :]
-        if peer is not None and peer not in heard and edges:
+        if peer is not None and peer in heard:
+            self._fixed_peer_unheard_since, self._fixed_peer_warned = None, False
+        elif peer is not None and edges:
             # A misspelt or absent peer left every edge local without a word.
             first = self._fixed_peer_unheard_since = self._fixed_peer_unheard_since or now
             if now - first >= FIXED_PEER_WARN_S and not self._fixed_peer_warned:
                 self._fixed_peer_warned = True
                 self.log.warning(
-                    "scheduler.fixed_placement %s: no telemetry from %s for %.0f s (heard: %s); "
-                    "every edge fuses locally until it reports",
+                    "scheduler.fixed_placement %s: %s for %.0f s (targets: %s); every edge fuses "
+                    "locally until it is one",
                     placement,
-                    peer,
+                    f"no telemetry from {peer}"
+                    if self.settings.scheduler.peers
+                    else "scheduler.peers is off",
                     now - first,
                     ", ".join(sorted(heard)) or "none",
                 )

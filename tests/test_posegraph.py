@@ -330,6 +330,23 @@ def test_the_same_bridging_loop_twice_is_one_vote():
     assert sorted(res2.accepted_loops) == sorted(ids) and len(res2.components) == 1
 
 
+def test_copies_of_a_wrong_bridge_do_not_outrank_distinct_agreeing_loops():
+    """Three copies of one wrong loop (three loops, one vote) against two good loops between
+    distinct pairs (two votes): the set was picked by its loop count, then fell short of
+    min_bridge_loops=2 on votes, and every loop of the pair was dropped, the good ones too (the
+    session's diff review)."""
+    _, g, loops, _ = _two_chains(np.eye(4))
+    good = [g.add_loop(a, b, T, INFO) for a, b, T in loops[:2]]
+    wrong_T = np.eye(4)
+    wrong_T[:3, 3] = [1.0, -1.0, 0.5]
+    a, b, _ = loops[0]
+    wrong = [g.add_loop(a + 3, b + 3, wrong_T, INFO) for _ in range(3)]
+    res = g.optimise(PoseGraphParams(min_bridge_loops=2))
+    assert len(res.components) == 1  # bridged (by the good pair's alignment)
+    assert not any("min_bridge_loops" in why for why in res.rejected_reasons.values()), res.rejected_reasons
+    assert len(good + wrong) == len(res.accepted_loops) + len(res.rejected_loops)
+
+
 # ------------------------------------------------------------------------------ bad input
 def test_bad_input_raises_clear_errors():
     g = PoseGraph()

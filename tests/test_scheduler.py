@@ -1764,6 +1764,11 @@ def test_a_profile_named_in_telemetry_is_read_only_as_a_small_toml_file(tmp_path
     big.write_bytes(b"#" * (MAX_PROFILE_BYTES + 1))
     with pytest.raises(ProfileError, match="is over"):
         load_profile(str(big))
+    secret = tmp_path / "secret.toml"
+    secret.write_text('password = "hunter2"\n')
+    with pytest.raises(ProfileError) as err:  # named by what is wrong, not by its values
+        load_profile(str(secret))
+    assert "hunter2" not in str(err.value)
     node = SchedulerNode(Settings())
     for i in range(MAX_BAD_PROFILES + 10):
         node._on_telemetry(_TelSample(_edge_telemetry(node_id=f"e{i}", profile=f"/nowhere/{i}.toml")))
@@ -1791,5 +1796,5 @@ def test_a_fixed_placement_naming_a_peer_that_never_reports_is_named_once(
         for t in (0.0, 1.0, FIXED_PEER_WARN_S + 0.5, FIXED_PEER_WARN_S + 5):
             node._publish_fixed("peer:edge9", 1000.0 + t)
     said = [r.getMessage() for r in caplog.records if "no telemetry from edge9" in r.getMessage()]
-    assert len(said) == 1 and "heard: edge0" in said[0], said
+    assert len(said) == 1 and "targets: edge0" in said[0], said
     assert node._last_sent["edge0"][0] == "local"

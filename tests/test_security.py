@@ -487,7 +487,8 @@ def test_templates_are_current_and_parse(tmp_path: Path) -> None:
 def test_a_tls_run_gives_each_node_only_its_own_key(tmp_path: Path) -> None:
     """``run --tls`` made one folder with every node's key and the CA's and gave it to every
     node: an edge that read ``cloud.key`` could be the cloud, and ``ca.key`` mints any name (the
-    security review). Each node now gets ``ca.pem`` and its own pair only; the run still works."""
+    security review). Each node now gets ``ca.pem`` and its own pair only, the shared folder keeps
+    only the operator's; the run still works."""
     from edge_node.sources.synthetic import SyntheticConfig, SyntheticSource
     from edge_node.sources.tum import write_tum_folder
     from services.config import Settings
@@ -509,3 +510,5 @@ def test_a_tls_run_gives_each_node_only_its_own_key(tmp_path: Path) -> None:
             ["ca.pem", f"{c.stem}.pem", f"{c.stem}.key"]
         )
         assert stat.S_IMODE((folder / f"{c.stem}.key").stat().st_mode) == 0o600
+    shared = tmp_path / "out" / "run" / "certs"  # the operator's: no other key, nor the CA's
+    assert sorted(p.name for p in shared.glob("*.key")) == ["operator.key"]
