@@ -250,5 +250,10 @@ def ply_vertex_count(path: Path) -> int | None:
             head = fh.read(4096)
     except OSError:
         return None
+    return ply_header_vertex_count(head)
+
+
+def ply_header_vertex_count(head: bytes) -> int | None:
+    """The vertex count declared in a PLY file's first bytes (None: not a PLY, or no count)."""
     declared = re.search(rb"element vertex (\d+)", head) if head.startswith(b"ply") else None
     return int(declared.group(1)) if declared else None

@@ -546,11 +546,11 @@ class EdgeNode(Node):
                 raise ProtoError(f"it answers for {msg.edge_id}")
             with self._lock:
                 current = parse_peer(self.mode)
-            if peer_id != current and peer_id in self._peers_offloaded_to:
-                # A late answer of a session that ended (a re-sent end draws a second close).
-                self.log.debug("late answer of %s's ended session on %s: not used", peer_id, key)
-                return
             if peer_id != current:
+                if peer_id in self._peers_offloaded_to:
+                    # A late answer of a session that ended (a re-sent end draws a second close).
+                    self.log.debug("late answer of %s's ended session on %s: not used", peer_id, key)
+                    return
                 raise ProtoError(f"this edge offloads to {current or 'no peer'} now")
         except ProtoError as e:
             self._refuse_answer(key, e)

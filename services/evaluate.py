@@ -15,7 +15,7 @@ import numpy as np
 import open3d as o3d
 
 from evaluation import ate, mesh_metrics, read_tum_trajectory, rpe, surface_from_depth
-from evaluation.mesh import ply_vertex_count
+from evaluation.mesh import ply_header_vertex_count
 from evaluation.trajectory import surface_alignment
 
 
@@ -41,7 +41,7 @@ def _read_mesh(path: Path) -> o3d.geometry.TriangleMesh:
         head = fh.read(4096)
     if not head.startswith(b"ply"):
         raise ValueError(f"{path}: not a PLY file (it does not start with 'ply')")
-    declared = ply_vertex_count(path)
+    declared = ply_header_vertex_count(head)
     if declared == 0:
         return o3d.geometry.TriangleMesh()  # (Open3D's reader warns on the console about it)
     mesh = o3d.io.read_triangle_mesh(str(path))

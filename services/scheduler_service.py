@@ -63,6 +63,7 @@ MAX_FRAME_S = 3600.0
 # token comes back.
 LOST_QUIET_S = 3.0
 MAX_BAD_PROFILES = 64  # profile names that did not load, kept to be named once each
+MAX_LOGGED_REFUSALS = 64  # telemetry refusals (key, kind) logged once each
 FIXED_PEER_WARN_S = 10.0  # a fixed placement's peer unheard this long is named in the log
 
 
@@ -213,7 +214,7 @@ class SchedulerNode(Node):
         except ProtoError as e:
             self.telemetry_rejected += 1
             said = (key, str(e).split(":", 1)[0])  # (once per key and kind: it comes every second)
-            if said not in self._refusals_logged and len(self._refusals_logged) < MAX_BAD_PROFILES:
+            if said not in self._refusals_logged and len(self._refusals_logged) < MAX_LOGGED_REFUSALS:
                 self._refusals_logged.add(said)
                 self.log.warning("refused telemetry on %s: %s", key, e)
             return
